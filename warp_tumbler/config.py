@@ -1,0 +1,370 @@
+"""Scene configuration: TOML files read into typed, validated, frozen dataclasses.
+
+Every value is SI (metres, seconds, kilograms, newtons) except where the key's name says
+otherwise (``rotation_rpm``). Each field carries its unit, range and a one-line description in
+its metadata; ``load_config`` rejects unknown keys (naming the nearest valid one), wrong types
+and out-of-range values, and every error names the offending key and value.
+
+Below this layer the code takes these dataclasses or keyword arguments, never raw dicts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, get_type_hints
+
+__all__ = [
+    "ConfigError",
+    "SceneConfig",
+    "DrumConfig",
+    "ParticlesConfig",
+    "ContactConfig",
+    "NeighboursConfig",
+    "FillConfig",
+    "RunConfig",
+    "OutputConfig",
+    "load_config",
+    "config_from_dict",
+    "config_to_dict",
+    "builtin_scene_path",
+    "builtin_scene_names",
+]
+
+
+class ConfigError(ValueError):
+    """A scene file that cannot be run. The message names the key and the bad value."""
+
+
+def param(default: Any = dataclasses.MISSING, *, unit: str = "", doc: str = "", gt=None, ge=None,
+          lt=None, le=None, choices=None, length=None):
+    """A config field with its unit, allowed range and description (used by the validator)."""
+    meta = dict(unit=unit, doc=doc, gt=gt, ge=ge, lt=lt, le=le, choices=choices, length=length)
+    if isinstance(default, list):
+        return field(default_factory=lambda: tuple(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SceneConfig:
+    """[scene]: what the scene is and the body force acting on it."""
+
+    name: str = param("scene", doc="short name, used for default output file names")
+    description: str = param("", doc="free text")
+    gravity: tuple = param([0.0, -9.81, 0.0], unit="m/s^2", length=3,
+                           doc="gravitational acceleration; the drum axis is z, so -y is down")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DrumConfig:
+    """[drum]: a closed cylinder, axis along z through x = y = 0, end plates at z = 0 and z = width."""
+
+    diameter: float = param(unit="m", gt=0.0, doc="inner diameter of the cylinder")
+    width: float = param(unit="m", gt=0.0, doc="inner axial width between the end plates")
+    rotation_rpm: float = param(0.0, unit="rev/min", ge=-600.0, le=600.0,
+                                doc="drum speed after spin-up, positive = counter-clockwise about +z")
+    spin_up_time: float = param(0.5, unit="s", ge=0.0,
+                                doc="linear ramp from rest to full speed after the bed has settled")
+
+    @property
+    def radius(self) -> float:
+        return 0.5 * self.diameter
+
+    @property
+    def angular_velocity(self) -> float:
+        """Drum speed after spin-up [rad/s]."""
+        return self.rotation_rpm * 2.0 * math.pi / 60.0
+
+    @property
+    def turn_time(self) -> float:
+        """Time of one drum revolution at full speed [s] (inf for a drum at rest)."""
+        return math.inf if self.rotation_rpm == 0.0 else 60.0 / abs(self.rotation_rpm)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ParticlesConfig:
+    """[particles]: monodisperse spheres."""
+
+    count: int = param(unit="", ge=1, le=50_000_000, doc="number of spheres")
+    diameter: float = param(unit="m", gt=0.0)
+    density: float = param(unit="kg/m^3", gt=0.0)
+
+    @property
+    def radius(self) -> float:
+        return 0.5 * self.diameter
+
+    @property
+    def mass(self) -> float:
+        return self.density * math.pi / 6.0 * self.diameter**3
+
+
+@dataclass(frozen=True, kw_only=True)
+class ContactConfig:
+    """[contact]: linear spring-dashpot normal force, tangential spring with history, Coulomb limit."""
+
+    stiffness_normal: float = param(5.0e4, unit="N/m", gt=0.0, doc="kappa_n")
+    stiffness_tangential: float | None = param(None, unit="N/m", gt=0.0,
+                                               doc="kappa_t; default 2/7 kappa_n (equal normal and tangential periods)")
+    restitution: float = param(0.9, unit="", gt=0.0, le=1.0, doc="normal restitution, sphere-sphere")
+    restitution_wall: float = param(0.9, unit="", gt=0.0, le=1.0, doc="normal restitution, sphere-wall")
+    friction: float = param(0.5, unit="", ge=0.0, le=10.0, doc="Coulomb coefficient, sphere-sphere")
+    friction_wall: float = param(0.5, unit="", ge=0.0, le=10.0, doc="Coulomb coefficient, sphere-wall")
+    tangential_damping_ratio: float | None = param(None, unit="", ge=0.0, le=1.0,
+                                                   doc="damping ratio of the tangential spring; default the normal one")
+    tangential_spring: bool = param(True, doc="keep the tangential spring (history); false leaves only the dashpot")
+    steps_per_contact_time: float = param(50.0, unit="", ge=20.0, le=1.0e6,
+                                          doc="DEM step = shortest contact time / this (>= 20 for accuracy)")
+
+    @property
+    def stiffness_tangential_value(self) -> float:
+        return self.stiffness_tangential if self.stiffness_tangential is not None else 2.0 / 7.0 * self.stiffness_normal
+
+
+@dataclass(frozen=True, kw_only=True)
+class NeighboursConfig:
+    """[neighbours]: the Verlet list built from a hash grid and kept while no sphere has moved far."""
+
+    skin: float | None = param(None, unit="m", gt=0.0, doc="extra search distance; default 0.2 d")
+    max_per_particle: int = param(24, ge=1, le=256, doc="neighbour slots per sphere (overflow stops the run)")
+    check_interval: int = param(10, ge=2, le=10_000,
+                                doc="substeps between checks whether the list must be rebuilt (even)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FillConfig:
+    """[fill]: spheres placed on a jittered lattice low in the drum, then settled at rest."""
+
+    seed: int = param(1, ge=0, doc="random seed of the jitter (the fill is reproducible from it)")
+    lattice_spacing: float = param(1.05, unit="d", ge=1.0, le=3.0, doc="lattice spacing in diameters")
+    jitter: float = param(0.02, unit="d", ge=0.0, lt=0.5, doc="random offset of each site, in diameters")
+    settle: bool = param(True, doc="let the spheres fall and come to rest before the drum turns")
+    settle_rms_speed: float = param(2.0e-3, unit="m/s", gt=0.0, doc="settled once the rms sphere speed is below this")
+    settle_time_max: float = param(3.0, unit="s", gt=0.0, doc="give up settling after this long (a warning)")
+    settle_check_interval: float = param(0.05, unit="s", gt=0.0, doc="time between settle checks")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunConfig:
+    """[run]: how long to simulate, counted from the start of spin-up."""
+
+    duration: float = param(unit="s", gt=0.0)
+    substeps_per_launch: int = param(100, ge=2, le=100_000,
+                                     doc="DEM substeps per captured-graph launch (even)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class OutputConfig:
+    """[output]: what goes into the HDF5 file and when."""
+
+    snapshot_interval: float = param(1.0 / 30.0, unit="s", gt=0.0, doc="time between snapshots")
+    record_start: float = param(0.0, unit="s", ge=0.0, doc="first snapshot time (seed: after one drum turn)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Config:
+    """A whole scene file."""
+
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    drum: DrumConfig = field(default=None)
+    particles: ParticlesConfig = field(default=None)
+    contact: ContactConfig = field(default_factory=ContactConfig)
+    neighbours: NeighboursConfig = field(default_factory=NeighboursConfig)
+    fill: FillConfig = field(default_factory=FillConfig)
+    run: RunConfig = field(default=None)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    source: str = field(default="<dict>", compare=False, metadata=dict(internal=True))
+    toml_text: str = field(default="", compare=False, metadata=dict(internal=True))
+
+    @property
+    def sections(self):
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if not f.metadata.get("internal")}
+
+
+_REQUIRED_SECTIONS = ("drum", "particles", "run")
+
+
+# --------------------------------------------------------------------------------------------
+# validation
+
+
+def _check_value(where: str, name: str, value: Any, tp, meta: dict) -> Any:
+    """Coerce and range-check one value; raise ConfigError naming `where.name`."""
+    key = f"[{where}] {name}"
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} = {value!r}: must be true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key} = {value!r}: must be an integer")
+    elif tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key} = {value!r}: must be a number")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{key} = {value!r}: must be finite")
+    elif tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} = {value!r}: must be a string")
+    elif tp is tuple:
+        n = meta.get("length")
+        if not isinstance(value, (list, tuple)) or (n is not None and len(value) != n):
+            raise ConfigError(f"{key} = {value!r}: must be an array of {n} numbers")
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+            raise ConfigError(f"{key} = {value!r}: every entry must be a finite number")
+        value = tuple(float(v) for v in value)
+    unit = f" {meta['unit']}" if meta.get("unit") else ""
+    if tp in (int, float):
+        for bound, ok, word in (("gt", lambda v, b: v > b, ">"), ("ge", lambda v, b: v >= b, ">="),
+                                ("lt", lambda v, b: v < b, "<"), ("le", lambda v, b: v <= b, "<=")):
+            b = meta.get(bound)
+            if b is not None and not ok(value, b):
+                raise ConfigError(f"{key} = {value!r}: must be {word} {b}{unit}")
+    if meta.get("choices") is not None and value not in meta["choices"]:
+        raise ConfigError(f"{key} = {value!r}: must be one of {', '.join(map(repr, meta['choices']))}")
+    return value
+
+
+def _unknown_key_error(where: str, key: str, valid) -> ConfigError:
+    near = difflib.get_close_matches(key, list(valid), n=1, cutoff=0.5)
+    hint = f"; did you mean '{near[0]}'?" if near else f"; valid keys: {', '.join(sorted(valid))}"
+    label = f"[{where}] {key}" if where else f"[{key}]"
+    return ConfigError(f"unknown key {label}{hint}")
+
+
+def _section_from_table(cls, where: str, table: Any):
+    if not isinstance(table, dict):
+        raise ConfigError(f"[{where}] must be a table, got {table!r}")
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in table:
+        if key not in fields:
+            raise _unknown_key_error(where, key, fields)
+    values = {}
+    for name, f in fields.items():
+        if name in table:
+            tp = hints[name]
+            base = tp
+            if getattr(tp, "__args__", None) and type(None) in tp.__args__:  # X | None
+                base = next(a for a in tp.__args__ if a is not type(None))
+            values[name] = _check_value(where, name, table[name], base, f.metadata)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ConfigError(f"[{where}] {name}: missing (required, {f.metadata.get('doc') or f.metadata.get('unit')})")
+    return cls(**values)
+
+
+_SECTION_TYPES = {
+    "scene": SceneConfig,
+    "drum": DrumConfig,
+    "particles": ParticlesConfig,
+    "contact": ContactConfig,
+    "neighbours": NeighboursConfig,
+    "fill": FillConfig,
+    "run": RunConfig,
+    "output": OutputConfig,
+}
+
+
+def config_from_dict(data: dict, *, source: str = "<dict>", toml_text: str = "") -> Config:
+    """Build and validate a Config from a parsed TOML document (a dict of tables)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: a scene must be a TOML document of tables")
+    for key in data:
+        if key not in _SECTION_TYPES:
+            raise _unknown_key_error("", key, _SECTION_TYPES)
+    for key in _REQUIRED_SECTIONS:
+        if key not in data:
+            raise ConfigError(f"[{key}]: missing section (required)")
+    sections = {name: _section_from_table(cls, name, data.get(name, {})) for name, cls in _SECTION_TYPES.items()}
+    cfg = Config(**sections, source=source, toml_text=toml_text)
+    _check_scene(cfg)
+    return cfg
+
+
+def _check_scene(cfg: Config) -> None:
+    """Cross-field checks: refuse scenes that cannot be built or run, naming the keys involved."""
+    d, drum, p = cfg.particles.diameter, cfg.drum, cfg.particles
+    if d >= drum.width:
+        raise ConfigError(f"[particles] diameter = {d!r}: must be smaller than [drum] width = {drum.width!r} m")
+    if d >= drum.diameter:
+        raise ConfigError(f"[particles] diameter = {d!r}: must be smaller than [drum] diameter = {drum.diameter!r} m")
+    # spheres must fit: their volume at random close packing (0.64) within the drum
+    drum_volume = math.pi * drum.radius**2 * drum.width
+    bed_volume = p.count * math.pi / 6.0 * d**3 / 0.64
+    if bed_volume > drum_volume:
+        raise ConfigError(
+            f"[particles] count = {p.count}: {p.count} spheres of {d} m need {bed_volume:.3g} m^3 at close "
+            f"packing, more than the drum's {drum_volume:.3g} m^3")
+    if cfg.run.substeps_per_launch % 2:
+        raise ConfigError(f"[run] substeps_per_launch = {cfg.run.substeps_per_launch}: must be even "
+                          "(positions ping-pong between two buffers)")
+    if cfg.neighbours.check_interval % 2:
+        raise ConfigError(f"[neighbours] check_interval = {cfg.neighbours.check_interval}: must be even")
+    skin = cfg.neighbours.skin
+    if skin is not None and skin > 2.0 * d:
+        raise ConfigError(f"[neighbours] skin = {skin!r}: larger than 2 d = {2 * d!r} m would list far more "
+                          "partners than can touch")
+    if cfg.output.record_start > cfg.run.duration:
+        raise ConfigError(f"[output] record_start = {cfg.output.record_start!r}: after the end of the run "
+                          f"([run] duration = {cfg.run.duration!r} s)")
+    if cfg.output.snapshot_interval > cfg.run.duration:
+        raise ConfigError(f"[output] snapshot_interval = {cfg.output.snapshot_interval!r}: longer than "
+                          f"[run] duration = {cfg.run.duration!r} s")
+
+
+def load_config(path: str | Path, overrides: dict | None = None) -> Config:
+    """Read a scene file (a path, or the name of a built-in scene such as 'air_5rpm')."""
+    path = resolve_scene_path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read ({e.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    for dotted, value in (overrides or {}).items():
+        section, key = dotted.split(".", 1)
+        data.setdefault(section, {})[key] = value
+    try:
+        return config_from_dict(data, source=str(path), toml_text=text)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+
+
+def config_to_dict(cfg: Config) -> dict:
+    """The resolved scene (defaults filled in) as plain TOML-able data; None values are left out."""
+    out = {}
+    for name, section in cfg.sections.items():
+        table = {}
+        for f in dataclasses.fields(section):
+            v = getattr(section, f.name)
+            if v is not None:
+                table[f.name] = list(v) if isinstance(v, tuple) else v
+        out[name] = table
+    return out
+
+
+def builtin_scene_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("warp_tumbler.configs").iterdir() if p.name.endswith(".toml"))
+
+
+def builtin_scene_path(name: str) -> Path:
+    return Path(str(resources.files("warp_tumbler.configs") / f"{name}.toml"))
+
+
+def resolve_scene_path(path: str | Path) -> Path:
+    p = Path(path)
+    if p.exists():
+        return p
+    if p.suffix == "" and builtin_scene_path(str(path)).exists():
+        return builtin_scene_path(str(path))
+    names = builtin_scene_names()
+    near = difflib.get_close_matches(str(path), names, n=1)
+    hint = f"; did you mean '{near[0]}'?" if near else f"; built-in scenes: {', '.join(names)}"
+    raise ConfigError(f"scene file '{path}' not found{hint}")
