@@ -12,15 +12,13 @@ import importlib
 import sys
 
 from warp_tumbler import __version__
+from warp_tumbler.errors import UserError
 
 # one line per sub-command module; each defines add_cli(subparsers)
 COMMAND_MODULES = [
     "warp_tumbler.simulate",
+    "warp_tumbler.analysis",
 ]
-
-
-class UserError(Exception):
-    """An error in what the user asked for (bad file, bad option): printed plainly, exit code 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:

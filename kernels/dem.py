@@ -1,0 +1,382 @@
+"""Soft-sphere DEM in a rotating drum: contact laws, the substep kernel and the Verlet neighbour list.
+
+Conventions (used by every function here):
+- n is the unit normal from sphere i towards its partner (sphere j, or the wall).
+- overlap > 0 when touching; the relative velocity of i's contact point with respect to the
+  partner's is v_rel, and v_rel . n > 0 means approach.
+- Forces and torques are those acting on sphere i.
+- The drum axis is z through x = y = 0; the cylinder has radius R, end plates at z = 0 and z = W,
+  and the walls move with the drum: velocity Omega z_hat x c at a wall point c.
+
+Data layout, N spheres, K neighbour slots, slot-major so that thread i of a warp reads
+consecutive addresses (coalesced on the GPU):
+- neighbour_partner (K, N) int32, neighbour_count (N,) int32
+- tangential_spring (K, N) vec3: the accumulated tangential displacement of the contact i-j as
+  sphere i sees it (j holds the exact negative: every expression below is antisymmetric in i, j
+  in floating point too, so Newton's third law holds to the last bit without atomics).
+- wall_spring (3, N) vec3: slot 0 the cylinder, 1 the plate z = 0, 2 the plate z = W.
+
+Positions are float64 (vec3d), everything else float32: at 1e-5 s steps a sphere creeping at
+1e-4 m/s moves 1e-9 m per step, below half a float32 ulp at 0.09 m from the axis, so float32
+positions would freeze slow creep and put rounding noise of ~1e-4 into every collision's energy.
+Overlaps and normals are formed in float64 from the centres, then carried in float32.
+
+Each substep is one kernel: sphere i gathers its contact forces, integrates itself, and writes
+its new state into the other half of a pair of ping-pong buffers, so no thread reads a position
+another thread is writing.
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+WALL_CYLINDER = wp.constant(0)
+WALL_PLATE_LOW = wp.constant(1)
+WALL_PLATE_HIGH = wp.constant(2)
+WALL_SLOTS = 3
+
+# status_flags indices (read by the host at snapshot times, never inside the step loop)
+FLAG_NEIGHBOUR_OVERFLOW = wp.constant(0)  # a sphere had more than K partners within the skin
+FLAG_SKIN_OVERRUN = wp.constant(1)  # a sphere moved more than skin/2 before the list was rebuilt
+FLAG_NONFINITE = wp.constant(2)  # a position or velocity became NaN or Inf
+STATUS_FLAG_COUNT = 3
+
+
+@wp.struct
+class ContactLaw:
+    """Linear spring-dashpot with a Coulomb-limited tangential spring (one per partner kind).
+
+    Dashpots scale with the pair's effective mass, eta = coefficient * sqrt(m_eff), so that one
+    law gives every pair the same restitution (the host computes the coefficients from the
+    damping ratios: 2 zeta_n sqrt(kappa_n) and 2 zeta_t sqrt((2/7) kappa_t)).
+    """
+
+    stiffness_normal: float  # kappa_n [N/m]
+    stiffness_tangential: float  # kappa_t [N/m]; 0 switches the spring off (dashpot-only friction)
+    damping_normal: float  # eta_n / sqrt(m_eff) [sqrt(N/m)]
+    damping_tangential: float  # eta_t / sqrt(m_eff) [sqrt(N/m)]
+    friction: float  # Coulomb coefficient mu
+
+
+@wp.struct
+class DrumGeometry:
+    radius: float  # inner radius of the cylinder [m]
+    width: float  # axial distance between the end plates [m]
+
+
+# ---------------------------------------------------------------------------------------------
+# contact law pieces
+
+
+@wp.func
+def rotate_spring_into_plane(spring: wp.vec3, normal: wp.vec3):
+    """Project the stored tangential spring onto the current tangent plane, keeping its length.
+
+    The contact normal turns as the pair rolls; without this the spring would acquire a normal
+    component and do spurious work.
+    """
+    projected = spring - wp.dot(spring, normal) * normal
+    length_old = wp.length(spring)
+    length_new = wp.length(projected)
+    if length_new > 1.0e-30:
+        return projected * (length_old / length_new)
+    return wp.vec3(0.0)
+
+
+@wp.func
+def contact_force(
+    law: ContactLaw,
+    overlap: float,
+    normal: wp.vec3,
+    relative_velocity: wp.vec3,
+    effective_mass: float,
+    spring: wp.vec3,
+    dt: float,
+):
+    """Force on i from one contact and the updated tangential spring.
+
+    Normal: f_n = -(kappa_n overlap + eta_n v_n) n (tension allowed, as in the analytic linear
+    model the restitution formula comes from). Tangential: the spring accumulates the slip,
+    f_t = -kappa_t s - eta_t v_s; if |f_t| > mu max(f_n, 0) it is scaled back to the Coulomb limit
+    and the spring truncated to match (Cundall and Strack 1979).
+    Returns (total force on i, new spring).
+    """
+    normal_speed = wp.dot(relative_velocity, normal)
+    slip_velocity = relative_velocity - normal_speed * normal
+    sqrt_mass = wp.sqrt(effective_mass)
+    normal_magnitude = law.stiffness_normal * overlap + law.damping_normal * sqrt_mass * normal_speed
+    force_normal = -normal_magnitude * normal
+
+    damping_tangential = law.damping_tangential * sqrt_mass
+    new_spring = wp.vec3(0.0)
+    if law.stiffness_tangential > 0.0:
+        new_spring = rotate_spring_into_plane(spring, normal) + slip_velocity * dt
+    force_tangential = -law.stiffness_tangential * new_spring - damping_tangential * slip_velocity
+    coulomb_limit = law.friction * wp.max(normal_magnitude, 0.0)
+    magnitude_tangential = wp.length(force_tangential)
+    if magnitude_tangential > coulomb_limit:
+        force_tangential = force_tangential * (coulomb_limit / magnitude_tangential)
+        if law.stiffness_tangential > 0.0:
+            new_spring = -(force_tangential + damping_tangential * slip_velocity) / law.stiffness_tangential
+    return force_normal + force_tangential, new_spring
+
+
+@wp.func
+def drum_wall_velocity(angular_velocity: float, point: wp.vec3):
+    """Velocity of the drum wall at `point`: Omega z_hat x point."""
+    return wp.vec3(-angular_velocity * point[1], angular_velocity * point[0], 0.0)
+
+
+@wp.func
+def drum_angular_velocity(drum_drive: wp.array(dtype=float), time: float):
+    """Drum speed at `time` [s]: a linear ramp from 0 at t = 0 to the target over spin_up_time."""
+    target = drum_drive[0]
+    spin_up_time = drum_drive[1]
+    if time <= 0.0:
+        return 0.0
+    if time >= spin_up_time:
+        return target
+    return target * time / spin_up_time
+
+
+@wp.func
+def wall_contact(
+    wall: int,
+    drum: DrumGeometry,
+    x: wp.vec3d,
+    radius: float,
+):
+    """Overlap, normal (sphere -> wall) and wall contact point of sphere x with one drum wall."""
+    overlap = float(0.0)
+    normal = wp.vec3(0.0)
+    point = wp.vec3(x)
+    if wall == WALL_CYLINDER:
+        rho = wp.sqrt(x[0] * x[0] + x[1] * x[1])
+        overlap = wp.float32(rho + wp.float64(radius) - wp.float64(drum.radius))
+        if rho > wp.float64(0.0):
+            normal = wp.vec3(wp.float32(x[0] / rho), wp.float32(x[1] / rho), 0.0)
+        point = wp.vec3(drum.radius * normal[0], drum.radius * normal[1], point[2])
+    elif wall == WALL_PLATE_LOW:
+        overlap = wp.float32(wp.float64(radius) - x[2])
+        normal = wp.vec3(0.0, 0.0, -1.0)
+        point = wp.vec3(point[0], point[1], 0.0)
+    else:
+        overlap = wp.float32(x[2] + wp.float64(radius) - wp.float64(drum.width))
+        normal = wp.vec3(0.0, 0.0, 1.0)
+        point = wp.vec3(point[0], point[1], drum.width)
+    return overlap, normal, point
+
+
+# ---------------------------------------------------------------------------------------------
+# kernels
+
+
+@wp.kernel
+def dem_substep(
+    positions: wp.array(dtype=wp.vec3d),
+    velocities: wp.array(dtype=wp.vec3),
+    angular_velocities: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),
+    inv_inertia: wp.array(dtype=float),
+    neighbour_partner: wp.array2d(dtype=wp.int32),
+    neighbour_count: wp.array(dtype=wp.int32),
+    position_at_build: wp.array(dtype=wp.vec3d),
+    particle_law: ContactLaw,
+    wall_law: ContactLaw,
+    drum: DrumGeometry,
+    drum_drive: wp.array(dtype=float),
+    step_counter: wp.array(dtype=wp.int64),
+    substep_in_block: int,
+    gravity: wp.vec3,
+    dt: float,
+    rebuild_distance: float,
+    overrun_distance: float,
+    # in-out: each thread touches only its own column
+    tangential_spring: wp.array2d(dtype=wp.vec3),
+    wall_spring: wp.array2d(dtype=wp.vec3),
+    max_overlap: wp.array(dtype=float),
+    # outputs
+    positions_out: wp.array(dtype=wp.vec3d),
+    velocities_out: wp.array(dtype=wp.vec3),
+    angular_velocities_out: wp.array(dtype=wp.vec3),
+    rebuild_flag: wp.array(dtype=wp.int32),
+    status_flags: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    x = positions[i]
+    v = velocities[i]
+    w = angular_velocities[i]
+    r = radius[i]
+    inv_m = inv_mass[i]
+    force = wp.vec3(0.0)
+    torque = wp.vec3(0.0)
+    largest_overlap = max_overlap[i]
+
+    # sphere-sphere contacts from the Verlet list
+    for k in range(neighbour_count[i]):
+        j = neighbour_partner[k, i]
+        offset = positions[j] - x
+        distance = wp.length(offset)
+        r_j = radius[j]
+        overlap = wp.float32(wp.float64(r + r_j) - distance)
+        if overlap > 0.0 and distance > wp.float64(0.0):
+            normal = wp.vec3(offset / distance)
+            lever_i = (r - 0.5 * overlap) * normal
+            lever_j = -(r_j - 0.5 * overlap) * normal
+            relative_velocity = (v + wp.cross(w, lever_i)) - (velocities[j] + wp.cross(angular_velocities[j], lever_j))
+            effective_mass = 1.0 / (inv_m + inv_mass[j])
+            f, s = contact_force(particle_law, overlap, normal, relative_velocity, effective_mass,
+                                 tangential_spring[k, i], dt)
+            tangential_spring[k, i] = s
+            force += f
+            torque += wp.cross(lever_i, f)
+            largest_overlap = wp.max(largest_overlap, overlap)
+        else:
+            tangential_spring[k, i] = wp.vec3(0.0)
+
+    # the cylinder and both end plates, moving with the drum
+    time = wp.float32(wp.float64(step_counter[0] + wp.int64(substep_in_block)) * wp.float64(dt))
+    omega_drum = drum_angular_velocity(drum_drive, time)
+    for wall in range(WALL_SLOTS):
+        overlap, normal, point = wall_contact(wall, drum, x, r)
+        if overlap > 0.0:
+            lever = (r - overlap) * normal
+            relative_velocity = v + wp.cross(w, lever) - drum_wall_velocity(omega_drum, point)
+            f, s = contact_force(wall_law, overlap, normal, relative_velocity, 1.0 / inv_m,
+                                 wall_spring[wall, i], dt)
+            wall_spring[wall, i] = s
+            force += f
+            torque += wp.cross(lever, f)
+            largest_overlap = wp.max(largest_overlap, overlap)
+        else:
+            wall_spring[wall, i] = wp.vec3(0.0)
+
+    # semi-implicit Euler: symplectic, second order in positions for a smooth force
+    v_new = v + dt * (force * inv_m + gravity)
+    x_new = x + wp.vec3d(dt * v_new)
+    w_new = w + dt * inv_inertia[i] * torque
+    positions_out[i] = x_new
+    velocities_out[i] = v_new
+    angular_velocities_out[i] = w_new
+    max_overlap[i] = largest_overlap
+
+    if not (wp.isfinite(x_new) and wp.isfinite(v_new) and wp.isfinite(w_new)):
+        status_flags[FLAG_NONFINITE] = 1
+    moved = wp.float32(wp.length(x_new - position_at_build[i]))
+    if moved > rebuild_distance:
+        rebuild_flag[0] = 1
+    if moved > overrun_distance:
+        status_flags[FLAG_SKIN_OVERRUN] = 1
+
+
+@wp.kernel
+def build_neighbour_list(
+    grid: wp.uint64,
+    positions: wp.array(dtype=wp.vec3d),
+    radius: wp.array(dtype=float),
+    skin: float,
+    search_radius: float,
+    old_partner: wp.array2d(dtype=wp.int32),
+    old_count: wp.array(dtype=wp.int32),
+    old_spring: wp.array2d(dtype=wp.vec3),
+    # outputs
+    new_partner: wp.array2d(dtype=wp.int32),
+    new_count: wp.array(dtype=wp.int32),
+    new_spring: wp.array2d(dtype=wp.vec3),
+    position_at_build: wp.array(dtype=wp.vec3d),
+    status_flags: wp.array(dtype=wp.int32),
+):
+    """List every sphere whose surface is within `skin` of sphere i, carrying each existing
+    contact's tangential spring over from the old list (contact history survives rebuilds)."""
+    tid = wp.tid()
+    i = wp.hash_grid_point_id(grid, tid)
+    x = positions[i]
+    r = radius[i]
+    capacity = new_partner.shape[0]
+    count = int(0)
+    query = wp.hash_grid_query(grid, x, wp.float64(search_radius))
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j != i:
+            gap = wp.length(positions[j] - x) - wp.float64(r + radius[j])
+            if gap < wp.float64(skin):
+                if count < capacity:
+                    spring = wp.vec3(0.0)
+                    for k in range(old_count[i]):
+                        if old_partner[k, i] == j:
+                            spring = old_spring[k, i]
+                    new_partner[count, i] = j
+                    new_spring[count, i] = spring
+                count += 1
+    if count > capacity:
+        status_flags[FLAG_NEIGHBOUR_OVERFLOW] = 1
+        count = capacity
+    new_count[i] = count
+    position_at_build[i] = x
+
+
+@wp.kernel
+def adopt_neighbour_list(
+    new_partner: wp.array2d(dtype=wp.int32),
+    new_count: wp.array(dtype=wp.int32),
+    new_spring: wp.array2d(dtype=wp.vec3),
+    # outputs
+    partner: wp.array2d(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
+    spring: wp.array2d(dtype=wp.vec3),
+    rebuild_flag: wp.array(dtype=wp.int32),
+):
+    """Copy the freshly built list over the live one (graphs cannot swap array pointers)."""
+    i = wp.tid()
+    n = new_count[i]
+    count[i] = n
+    for k in range(n):
+        partner[k, i] = new_partner[k, i]
+        spring[k, i] = new_spring[k, i]
+    if i == 0:
+        rebuild_flag[0] = 0
+
+
+@wp.kernel
+def advance_step_counter(step_counter: wp.array(dtype=wp.int64), substeps: int):
+    step_counter[0] = step_counter[0] + wp.int64(substeps)
+
+
+@wp.kernel
+def count_contacts(
+    positions: wp.array(dtype=wp.vec3d),
+    radius: wp.array(dtype=float),
+    neighbour_partner: wp.array2d(dtype=wp.int32),
+    neighbour_count: wp.array(dtype=wp.int32),
+    # outputs
+    contact_total: wp.array(dtype=wp.int32),
+):
+    """Sphere-sphere contacts (each pair once); run at snapshot times only."""
+    i = wp.tid()
+    x = positions[i]
+    n = int(0)
+    for k in range(neighbour_count[i]):
+        j = neighbour_partner[k, i]
+        if j > i and wp.length(positions[j] - x) < wp.float64(radius[i] + radius[j]):
+            n += 1
+    if n > 0:
+        wp.atomic_add(contact_total, 0, n)
+
+
+@wp.kernel
+def brute_force_contact_count(
+    positions: wp.array(dtype=wp.vec3d),
+    radius: wp.array(dtype=float),
+    gap_limit: float,
+    # outputs
+    partner_count: wp.array(dtype=wp.int32),
+):
+    """All-pairs reference for the hash grid: spheres within `gap_limit` of sphere i (tests only)."""
+    i = wp.tid()
+    x = positions[i]
+    n = int(0)
+    for j in range(positions.shape[0]):
+        if j != i and wp.length(positions[j] - x) - wp.float64(radius[i] + radius[j]) < wp.float64(gap_limit):
+            n += 1
+    partner_count[i] = n

@@ -1,0 +1,105 @@
+"""Scene files: the shipped ones load, and every kind of bad input gets an error naming the key."""
+
+import math
+
+import pytest
+
+from warp_tumbler.config import ConfigError, builtin_scene_names, config_from_dict, load_config
+from warp_tumbler.model import dem_step_limits
+
+
+def base():
+    return {"drum": {"diameter": 0.1794, "width": 0.0456},
+            "particles": {"count": 338, "diameter": 0.0125, "density": 2490.0},
+            "run": {"duration": 1.0}}
+
+
+@pytest.mark.parametrize("name", ["air_2rpm", "air_5rpm", "air_20rpm", "quickstart", "test_tiny"])
+def test_shipped_scenes_load(name):
+    cfg = load_config(name)
+    assert cfg.scene.name == name
+    assert name in builtin_scene_names()
+
+
+@pytest.mark.parametrize("rpm", [2, 5, 20])
+def test_seed_scenes_have_the_seed_numbers(rpm):
+    """Drum, beads and friction of DESIGN.md sec. 1; recording after one turn, 300 snapshots at 30/s."""
+    cfg = load_config(f"air_{rpm}rpm")
+    assert (cfg.drum.diameter, cfg.drum.width) == (0.1794, 0.0456)
+    assert (cfg.particles.count, cfg.particles.diameter, cfg.particles.density) == (338, 0.0125, 2490.0)
+    assert cfg.contact.friction == cfg.contact.friction_wall == 0.5
+    assert cfg.contact.restitution == cfg.contact.restitution_wall == 0.9
+    assert cfg.contact.stiffness_tangential_value == pytest.approx(2.0 / 7.0 * cfg.contact.stiffness_normal)
+    assert cfg.drum.rotation_rpm == rpm
+    assert cfg.output.record_start == pytest.approx(60.0 / rpm)
+    snapshots = (cfg.run.duration - cfg.output.record_start) / cfg.output.snapshot_interval
+    assert round(snapshots) == 300
+    t_c, dt = dem_step_limits(cfg)
+    assert dt == pytest.approx(t_c / 50.0)
+
+
+@pytest.mark.parametrize("section, key, value, message", [
+    ("drum", "diameter", -1.0, "[drum] diameter = -1.0: must be > 0.0 m"),
+    ("drum", "width", "wide", "[drum] width = 'wide': must be a number"),
+    ("particles", "count", 3.5, "[particles] count = 3.5: must be an integer"),
+    ("particles", "count", True, "[particles] count = True: must be an integer"),
+    ("contact", "restitution", 1.5, "[contact] restitution = 1.5: must be <= 1.0"),
+    ("contact", "friction", -0.1, "[contact] friction = -0.1: must be >= 0.0"),
+    ("contact", "steps_per_contact_time", 10, "[contact] steps_per_contact_time = 10.0: must be >= 20.0"),
+    ("contact", "tangential_spring", 1, "[contact] tangential_spring = 1: must be true or false"),
+    ("scene", "gravity", [0.0, -9.81], "[scene] gravity = [0.0, -9.81]: must be an array of 3 numbers"),
+    ("run", "duration", math.inf, "[run] duration = inf: must be finite"),
+    ("run", "substeps_per_launch", 101, "[run] substeps_per_launch = 101: must be even"),
+])
+def test_bad_values_name_key_and_value(section, key, value, message):
+    data = base()
+    data.setdefault(section, {})[key] = value
+    with pytest.raises(ConfigError) as err:
+        config_from_dict(data)
+    assert message in str(err.value)
+
+
+def test_unknown_keys_suggest_the_nearest():
+    data = base()
+    data["contact"] = {"restituion": 0.9}
+    with pytest.raises(ConfigError, match=r"unknown key \[contact\] restituion; did you mean 'restitution'\?"):
+        config_from_dict(data)
+    data = base()
+    data["partcles"] = {}
+    with pytest.raises(ConfigError, match=r"unknown key \[partcles\]; did you mean 'particles'\?"):
+        config_from_dict(data)
+
+
+def test_missing_required():
+    data = base()
+    del data["particles"]["density"]
+    with pytest.raises(ConfigError, match=r"\[particles\] density: missing"):
+        config_from_dict(data)
+    data = base()
+    del data["run"]
+    with pytest.raises(ConfigError, match=r"\[run\]: missing section"):
+        config_from_dict(data)
+
+
+def test_impossible_scenes_are_refused():
+    data = base()
+    data["particles"]["count"] = 3000  # far more than the drum holds
+    with pytest.raises(ConfigError, match=r"\[particles\] count = 3000: .* more than the drum"):
+        config_from_dict(data)
+    data = base()
+    data["particles"]["diameter"] = 0.05  # wider than the drum
+    with pytest.raises(ConfigError, match=r"\[particles\] diameter = 0.05: must be smaller than \[drum\] width"):
+        config_from_dict(data)
+    data = base()
+    data["output"] = {"record_start": 5.0}
+    with pytest.raises(ConfigError, match=r"\[output\] record_start = 5.0: after the end of the run"):
+        config_from_dict(data)
+
+
+def test_file_errors(tmp_path):
+    with pytest.raises(ConfigError, match="scene file 'air_5rmp' not found; did you mean 'air_5rpm'"):
+        load_config("air_5rmp")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[drum\ndiameter = 1")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad)

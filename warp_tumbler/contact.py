@@ -1,0 +1,28 @@
+"""Linear spring-dashpot contact: damping from restitution, contact time, the DEM step.
+
+Pure Python (no Warp): the host derives the numbers the kernels take. Formulas: DESIGN.md sec. 2.
+"""
+
+from __future__ import annotations
+
+import math
+
+
+def damping_ratio(restitution: float) -> float:
+    """zeta = -ln e / sqrt(pi^2 + ln^2 e), the damping ratio of a linear oscillator with restitution e."""
+    if not 0.0 < restitution <= 1.0:
+        raise ValueError(f"restitution = {restitution!r}: must be in (0, 1]")
+    log_e = math.log(restitution)
+    return -log_e / math.sqrt(math.pi**2 + log_e**2)
+
+
+def contact_time(stiffness_normal: float, effective_mass: float, restitution: float) -> float:
+    """Duration of one linear spring-dashpot contact [s]: pi / (omega_0 sqrt(1 - zeta^2))."""
+    zeta = damping_ratio(restitution)
+    omega_0 = math.sqrt(stiffness_normal / effective_mass)
+    return math.pi / (omega_0 * math.sqrt(1.0 - zeta**2))
+
+
+def max_overlap_estimate(stiffness_normal: float, effective_mass: float, impact_speed: float) -> float:
+    """Peak overlap of an undamped linear contact hit at `impact_speed` [m]: v sqrt(m_eff / kappa_n)."""
+    return impact_speed * math.sqrt(effective_mass / stiffness_normal)

@@ -1,0 +1,201 @@
+"""Model (what does not change during a run) and State (what a step advances) for the DEM.
+
+A Model is built from a Config; a State holds device arrays only, so that a step is a fixed
+sequence of kernel launches (graph-capturable) and a checkpoint is a copy of the State.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from warp_tumbler.config import Config
+from warp_tumbler.contact import contact_time, damping_ratio
+from warp_tumbler.kernels import dem as dem_kernels
+
+
+def make_contact_law(*, stiffness_normal: float, stiffness_tangential: float, restitution: float,
+                     friction: float, tangential_damping_ratio: float | None = None,
+                     tangential_spring: bool = True) -> dem_kernels.ContactLaw:
+    """Kernel parameters of one linear spring-dashpot law (see kernels/dem.py, ContactLaw).
+
+    The tangential dashpot has the normal damping ratio unless given, measured on the tangential
+    mode of two solid spheres (effective mass 2/7 m_eff); with the spring switched off it keeps
+    that dashpot, so friction then acts only while the contact slips.
+    """
+    zeta_n = damping_ratio(restitution)
+    zeta_t = zeta_n if tangential_damping_ratio is None else tangential_damping_ratio
+    law = dem_kernels.ContactLaw()
+    law.stiffness_normal = float(stiffness_normal)
+    law.stiffness_tangential = float(stiffness_tangential) if tangential_spring else 0.0
+    law.damping_normal = 2.0 * zeta_n * math.sqrt(stiffness_normal)
+    law.damping_tangential = 2.0 * zeta_t * math.sqrt(2.0 / 7.0 * stiffness_tangential)
+    law.friction = float(friction)
+    return law
+
+
+@dataclass(kw_only=True)
+class Model:
+    """Static description of a DEM scene on one device.
+
+    particle_radius: sphere radii [m], shape (N,)
+    particle_inv_mass: 1/m [1/kg], shape (N,)
+    particle_inv_inertia: 1/I with I = 2/5 m r^2 [1/(kg m^2)], shape (N,)
+    """
+
+    device: str
+    particle_count: int
+    particle_radius: wp.array
+    particle_inv_mass: wp.array
+    particle_inv_inertia: wp.array
+    particle_mass_host: np.ndarray  # [kg] (N,), for energies and output
+    particle_inertia_host: np.ndarray  # [kg m^2] (N,)
+    particle_law: dem_kernels.ContactLaw
+    wall_law: dem_kernels.ContactLaw
+    drum: dem_kernels.DrumGeometry
+    drum_angular_velocity: float  # target speed [rad/s]
+    spin_up_time: float  # [s]
+    gravity: tuple  # [m/s^2]
+    contact_time: float  # shortest contact duration in the scene [s]
+    dt: float  # DEM step [s], exactly representable in float32
+    skin: float  # Verlet-list skin [m]
+    max_neighbours: int
+    neighbour_check_interval: int  # substeps between rebuild checks (even)
+
+    @property
+    def search_radius(self) -> float:
+        """Largest centre distance a listed pair can have [m]."""
+        return 2.0 * float(self.particle_radius.numpy().max()) + self.skin
+
+    @property
+    def rebuild_distance(self) -> float:
+        """Displacement since the last build that asks for a rebuild at the next check [m].
+
+        A pair not in the list can only touch once one of the two has moved skin/2, so a
+        rebuild requested at skin/4 leaves skin/4 of travel for the up to check_interval
+        substeps until the check (6 m/s at the default 0.2 d skin, 10 substeps of 1e-5 s).
+        """
+        return 0.25 * self.skin
+
+    @property
+    def overrun_distance(self) -> float:
+        return 0.5 * self.skin
+
+
+def dem_step_limits(cfg: Config) -> tuple[float, float]:
+    """(shortest contact time [s], largest allowed DEM step [s]) for a scene."""
+    m = cfg.particles.mass
+    t_pp = contact_time(cfg.contact.stiffness_normal, 0.5 * m, cfg.contact.restitution)
+    t_pw = contact_time(cfg.contact.stiffness_normal, m, cfg.contact.restitution_wall)
+    t_c = min(t_pp, t_pw)
+    return t_c, t_c / cfg.contact.steps_per_contact_time
+
+
+def build_model(cfg: Config, *, device: str, dt: float) -> Model:
+    """The Model of a scene with DEM step `dt` (at most dem_step_limits(cfg)[1])."""
+    t_c, dt_max = dem_step_limits(cfg)
+    if dt > dt_max * (1.0 + 1e-6):
+        raise ValueError(f"dt = {dt!r} s exceeds the DEM limit {dt_max!r} s (contact time / steps_per_contact_time)")
+    n = cfg.particles.count
+    radius = np.full(n, cfg.particles.radius)
+    mass = np.full(n, cfg.particles.mass)
+    inertia = 0.4 * mass * radius**2
+    c = cfg.contact
+    common = dict(stiffness_normal=c.stiffness_normal, stiffness_tangential=c.stiffness_tangential_value,
+                  tangential_damping_ratio=c.tangential_damping_ratio, tangential_spring=c.tangential_spring)
+    drum = dem_kernels.DrumGeometry()
+    drum.radius = cfg.drum.radius
+    drum.width = cfg.drum.width
+    skin = cfg.neighbours.skin if cfg.neighbours.skin is not None else 0.2 * cfg.particles.diameter
+    return Model(
+        device=device,
+        particle_count=n,
+        particle_radius=wp.array(radius, dtype=float, device=device),
+        particle_inv_mass=wp.array(1.0 / mass, dtype=float, device=device),
+        particle_inv_inertia=wp.array(1.0 / inertia, dtype=float, device=device),
+        particle_mass_host=mass,
+        particle_inertia_host=inertia,
+        particle_law=make_contact_law(restitution=c.restitution, friction=c.friction, **common),
+        wall_law=make_contact_law(restitution=c.restitution_wall, friction=c.friction_wall, **common),
+        drum=drum,
+        drum_angular_velocity=cfg.drum.angular_velocity,
+        spin_up_time=cfg.drum.spin_up_time,
+        gravity=tuple(cfg.scene.gravity),
+        contact_time=t_c,
+        dt=float(np.float32(dt)),
+        skin=skin,
+        max_neighbours=cfg.neighbours.max_per_particle,
+        neighbour_check_interval=cfg.neighbours.check_interval,
+    )
+
+
+@dataclass(kw_only=True)
+class State:
+    """Everything a DEM step advances, on the device.
+
+    position, velocity, angular_velocity: [m] (vec3d), [m/s], [rad/s] (vec3), shape (N,). Their *_alt twins
+    are the other half of the ping-pong pair; after an even number of substeps the state is in
+    the primary arrays.
+    neighbour_partner (K, N), neighbour_count (N,), tangential_spring (K, N) [m],
+    wall_spring (3, N) [m]: contact history (see kernels/dem.py).
+    step_counter (1,) int64: substeps since t = 0 (the drum's clock).
+    """
+
+    position: wp.array
+    velocity: wp.array
+    angular_velocity: wp.array
+    position_alt: wp.array
+    velocity_alt: wp.array
+    angular_velocity_alt: wp.array
+    neighbour_partner: wp.array
+    neighbour_count: wp.array
+    tangential_spring: wp.array
+    wall_spring: wp.array
+    position_at_build: wp.array
+    step_counter: wp.array
+    drum_drive: wp.array  # [target angular velocity rad/s, spin-up time s]
+    max_overlap: wp.array  # largest overlap seen by each sphere since the last reset [m]
+    rebuild_flag: wp.array
+    status_flags: wp.array
+
+    # arrays a checkpoint must hold to restart exactly
+    CHECKPOINT_FIELDS = ("position", "velocity", "angular_velocity", "neighbour_partner", "neighbour_count",
+                         "tangential_spring", "wall_spring", "position_at_build", "step_counter", "drum_drive")
+
+
+def make_state(model: Model, position: np.ndarray, velocity: np.ndarray | None = None,
+               angular_velocity: np.ndarray | None = None) -> State:
+    """A State at the given sphere centres [m] (velocities default to rest), with no contact history."""
+    n, k, device = model.particle_count, model.max_neighbours, model.device
+    position = np.asarray(position, dtype=np.float64).reshape(n, 3)
+    velocity = np.zeros((n, 3), np.float32) if velocity is None else np.asarray(velocity, np.float32).reshape(n, 3)
+    angular_velocity = (np.zeros((n, 3), np.float32) if angular_velocity is None
+                        else np.asarray(angular_velocity, np.float32).reshape(n, 3))
+
+    def vec3(a):
+        return wp.array(a, dtype=wp.vec3, device=device)
+
+    def vec3d(a):
+        return wp.array(a, dtype=wp.vec3d, device=device)
+
+    return State(
+        position=vec3d(position),
+        velocity=vec3(velocity),
+        angular_velocity=vec3(angular_velocity),
+        position_alt=vec3d(position),
+        velocity_alt=vec3(velocity),
+        angular_velocity_alt=vec3(angular_velocity),
+        neighbour_partner=wp.full((k, n), -1, dtype=wp.int32, device=device),
+        neighbour_count=wp.zeros(n, dtype=wp.int32, device=device),
+        tangential_spring=wp.zeros((k, n), dtype=wp.vec3, device=device),
+        wall_spring=wp.zeros((dem_kernels.WALL_SLOTS, n), dtype=wp.vec3, device=device),
+        position_at_build=vec3d(position),
+        step_counter=wp.zeros(1, dtype=wp.int64, device=device),
+        drum_drive=wp.array([model.drum_angular_velocity, max(model.spin_up_time, 0.0)], dtype=float, device=device),
+        max_overlap=wp.zeros(n, dtype=float, device=device),
+        rebuild_flag=wp.ones(1, dtype=wp.int32, device=device),
+        status_flags=wp.zeros(dem_kernels.STATUS_FLAG_COUNT, dtype=wp.int32, device=device),
+    )

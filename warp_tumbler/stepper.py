@@ -1,0 +1,145 @@
+"""The DEM stepper: one block of substeps as a fixed sequence of launches, replayed as a graph.
+
+A block is `substeps` DEM substeps (even, for the ping-pong buffers). Every
+`neighbour_check_interval` substeps a conditional node rebuilds the Verlet list if some sphere
+has moved more than the rebuild distance; the rebuild (hash-grid build, list build, adopt) runs on
+the device, so a block never waits on the host. At the end of the block the step counter moves on.
+
+On CUDA the block is captured once and replayed with wp.capture_launch; on the CPU the same
+capture works (Warp >= 1.13) and removes the Python launch cost.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from warp_tumbler.kernels import dem as dem_kernels
+from warp_tumbler.model import Model, State
+
+
+def hash_grid_dim(particle_count: int) -> int:
+    """Cells per axis of the hash table (cells wrap, so this sizes the table, not the domain)."""
+    return int(min(128, max(8, math.ceil(particle_count ** (1.0 / 3.0)))))
+
+
+class DEMStepper:
+    """Advances a State by blocks of DEM substeps (contact forces, walls, gravity, integration)."""
+
+    def __init__(self, model: Model, state: State, *, substeps: int, use_graph: bool = True,
+                 gravity: tuple | None = None):
+        if substeps < 2 or substeps % 2:
+            raise ValueError(f"substeps = {substeps}: must be even and >= 2 (ping-pong buffers)")
+        self.model = model
+        self.state = state
+        self.substeps = substeps
+        self.device = model.device
+        # in liquid the fluid solve carries gravity; the DEM then adds contact forces only
+        self.gravity = wp.vec3(*(model.gravity if gravity is None else gravity))
+        n, k = model.particle_count, model.max_neighbours
+        self.grid = wp.HashGrid(*(3 * [hash_grid_dim(n)]), device=self.device, dtype=wp.float64)
+        self.grid.reserve(n)  # capture needs the grid's buffers allocated beforehand
+        self.search_radius = model.search_radius
+        self.scratch_partner = wp.full((k, n), -1, dtype=wp.int32, device=self.device)
+        self.scratch_count = wp.zeros(n, dtype=wp.int32, device=self.device)
+        self.scratch_spring = wp.zeros((k, n), dtype=wp.vec3, device=self.device)
+        self.contact_total = wp.zeros(1, dtype=wp.int32, device=self.device)
+        self.graph = None
+        self.use_graph = use_graph
+        self.rebuild_neighbours()
+
+    # -- pieces ---------------------------------------------------------------------------------
+
+    def rebuild_neighbours(self):
+        """Build the Verlet list from the primary position buffer, keeping contact springs."""
+        s, m = self.state, self.model
+        self.grid.build(s.position, self.search_radius)
+        wp.launch(dem_kernels.build_neighbour_list, dim=m.particle_count, device=self.device,
+                  inputs=[self.grid.id, s.position, m.particle_radius, m.skin, self.search_radius,
+                          s.neighbour_partner, s.neighbour_count, s.tangential_spring],
+                  outputs=[self.scratch_partner, self.scratch_count, self.scratch_spring,
+                           s.position_at_build, s.status_flags])
+        wp.launch(dem_kernels.adopt_neighbour_list, dim=m.particle_count, device=self.device,
+                  inputs=[self.scratch_partner, self.scratch_count, self.scratch_spring],
+                  outputs=[s.neighbour_partner, s.neighbour_count, s.tangential_spring, s.rebuild_flag])
+
+    def _substep(self, substep_in_block: int, forward: bool):
+        s, m = self.state, self.model
+        src = (s.position, s.velocity, s.angular_velocity)
+        dst = (s.position_alt, s.velocity_alt, s.angular_velocity_alt)
+        if not forward:
+            src, dst = dst, src
+        wp.launch(dem_kernels.dem_substep, dim=m.particle_count, device=self.device,
+                  inputs=[*src, m.particle_radius, m.particle_inv_mass, m.particle_inv_inertia,
+                          s.neighbour_partner, s.neighbour_count, s.position_at_build,
+                          m.particle_law, m.wall_law, m.drum, s.drum_drive, s.step_counter,
+                          substep_in_block, self.gravity, m.dt, m.rebuild_distance, m.overrun_distance,
+                          s.tangential_spring, s.wall_spring, s.max_overlap],
+                  outputs=[*dst, s.rebuild_flag, s.status_flags])
+
+    def record_block(self):
+        """Issue the launches of one block (used for capture and for eager stepping)."""
+        check = self.model.neighbour_check_interval
+        for k in range(self.substeps):
+            if k % check == 0 and k % 2 == 0:
+                wp.capture_if(self.state.rebuild_flag, self.rebuild_neighbours)
+            self._substep(k, forward=(k % 2 == 0))
+        wp.launch(dem_kernels.advance_step_counter, dim=1, device=self.device,
+                  inputs=[self.state.step_counter, self.substeps])
+
+    # -- driving --------------------------------------------------------------------------------
+
+    def capture(self):
+        with wp.ScopedCapture(device=self.device) as cap:
+            self.record_block()
+        self.graph = cap.graph
+
+    def advance(self, blocks: int = 1):
+        """Advance by `blocks` blocks; launches only, no host synchronisation."""
+        if self.use_graph and self.graph is None:
+            self.capture()
+        for _ in range(blocks):
+            if self.use_graph:
+                wp.capture_launch(self.graph)
+            else:
+                self.record_block()
+
+    @property
+    def block_time(self) -> float:
+        return self.substeps * self.model.dt
+
+    # -- read-outs (outside the step loop) -----------------------------------------------------
+
+    def status(self) -> dict:
+        """Device flags: neighbour overflow, skin overrun, non-finite state (host copy)."""
+        f = self.state.status_flags.numpy()
+        return {"neighbour_overflow": bool(f[dem_kernels.FLAG_NEIGHBOUR_OVERFLOW]),
+                "skin_overrun": bool(f[dem_kernels.FLAG_SKIN_OVERRUN]),
+                "nonfinite": bool(f[dem_kernels.FLAG_NONFINITE])}
+
+    def contact_count(self) -> int:
+        s, m = self.state, self.model
+        self.contact_total.zero_()
+        wp.launch(dem_kernels.count_contacts, dim=m.particle_count, device=self.device,
+                  inputs=[s.position, m.particle_radius, s.neighbour_partner, s.neighbour_count],
+                  outputs=[self.contact_total])
+        return int(self.contact_total.numpy()[0])
+
+    def take_max_overlap(self) -> float:
+        """Largest overlap any sphere had since the last call [m]; resets the record."""
+        value = float(self.state.max_overlap.numpy().max())
+        self.state.max_overlap.zero_()
+        return value
+
+    def time(self) -> float:
+        return float(self.state.step_counter.numpy()[0]) * self.model.dt
+
+    def kinetic_energy(self) -> float:
+        """Translational plus rotational kinetic energy [J] (host copy)."""
+        m = self.model
+        v = self.state.velocity.numpy().astype(np.float64)
+        w = self.state.angular_velocity.numpy().astype(np.float64)
+        return 0.5 * float(np.sum(m.particle_mass_host * np.sum(v * v, axis=1))
+                           + np.sum(m.particle_inertia_host * np.sum(w * w, axis=1)))
