@@ -1,0 +1,22 @@
+"""Analysis of finished runs: angles of repose, the flowing layer, surface speeds, the seed's Table 1.
+
+Pure numpy on the arrays of docs/FORMAT.md; the method is in docs/ANALYSIS.md.
+
+    from warp_tumbler.analysis import analyze_snapshots, read_run
+    run = read_run("runs/air_2rpm.h5")
+    result = analyze_snapshots(run.time, run.position, run.velocity, run.radius,
+                               drum_radius=run.drum_radius, drum_width=run.drum_width,
+                               angular_velocity=run.angular_velocity, gravity=run.gravity)
+    result.summary().thickness_in_diameters
+
+Modules: frame (canonical frame and bed-aligned coordinates), surface (free-surface fit),
+avalanches (static/dynamic angles), strip (profile, sliding box, fluxes), core (settings, result,
+pipeline), runfile (HDF5 in and out), cli (the `analyze` sub-command), synthetic (test snapshots).
+"""
+
+from warp_tumbler.analysis.cli import add_cli
+from warp_tumbler.analysis.core import SEED_TABLE_1, AnalysisSettings, RunAnalysis, analyze_snapshots
+from warp_tumbler.analysis.runfile import RunData, RunFileError, read_run, write_analysis
+
+__all__ = ["add_cli", "analyze_snapshots", "AnalysisSettings", "RunAnalysis", "SEED_TABLE_1", "read_run",
+           "write_analysis", "RunData", "RunFileError"]

@@ -1,0 +1,112 @@
+"""`warp-tumbler analyze RUN.h5 [RUN.h5 …] [--report DIR]`: a finished run into the seed's results."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from warp_tumbler.analysis.core import AnalysisSettings, RunAnalysis, analyze_snapshots
+from warp_tumbler.analysis.runfile import RunData, RunFileError, read_run, write_analysis
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "analyze", help="angles of repose, flowing layer and Table 1 from finished runs",
+        description="Analyse finished run files: bed angle of every snapshot, static and dynamic angles of "
+                    "repose, the strip's velocity profile, flowing-layer thickness, surface speeds and the "
+                    "mass-flux check. Results go into each file's /analysis group (replacing an earlier "
+                    "one); --report adds a markdown report with figures, and a Table 1 beside the seed's "
+                    "numbers over all the runs given. Lengths in metres; d is the mean sphere diameter. "
+                    "Method: docs/ANALYSIS.md.")
+    p.add_argument("runs", nargs="+", metavar="RUN.h5", help="run files written by `warp-tumbler simulate`")
+    p.add_argument("--report", metavar="DIR", help="write report.md and PNG figures into DIR (needs matplotlib)")
+    p.add_argument("--no-write", action="store_true", help="leave the run files untouched (no /analysis)")
+    p.add_argument("--fit-fraction", type=float, metavar="F", help="central fraction of the surface chord fitted "
+                   "(default 0.8)")
+    p.add_argument("--min-drop-deg", type=float, metavar="DEG", help="avalanche hysteresis in degrees (default 1)")
+    p.add_argument("--strip-width", type=float, metavar="M", help="strip width along the surface (default 2 d)")
+    p.add_argument("--sublayers", type=int, metavar="N", help="sub-layers across the strip's 2R (default 30)")
+    p.add_argument("--strip-alignment", choices=("snapshot", "mean"),
+                   help="strip follows each snapshot's bed angle (default) or the mean angle")
+    p.add_argument("--box-height", type=float, metavar="M", help="sliding-box height (default d)")
+    p.add_argument("--surface-band", type=float, metavar="M",
+                   help="depth below the surface whose speed is a snapshot's surface speed (default d)")
+    p.set_defaults(func=run_analyze)
+
+
+def settings_from_args(args: argparse.Namespace) -> AnalysisSettings:
+    chosen = dict(fit_fraction=args.fit_fraction, strip_width=args.strip_width, sublayer_count=args.sublayers,
+                  strip_alignment=args.strip_alignment, box_height=args.box_height, surface_band=args.surface_band,
+                  min_drop=None if args.min_drop_deg is None else math.radians(args.min_drop_deg))
+    return AnalysisSettings(**{k: v for k, v in chosen.items() if v is not None})
+
+
+def analyze_run(run: RunData, settings: AnalysisSettings) -> RunAnalysis:
+    """Analyse a run read by read_run."""
+    return analyze_snapshots(run.time, run.position, run.velocity, run.radius, drum_radius=run.drum_radius,
+                             drum_width=run.drum_width, angular_velocity=run.angular_velocity,
+                             gravity=run.gravity, settings=settings)
+
+
+def summary_lines(run: RunData, analysis: RunAnalysis) -> list[str]:
+    """A few lines per run for the terminal."""
+    s = analysis.summary()
+
+    def angle(stats):
+        return (f"{math.degrees(stats.mean):.2f} ± {math.degrees(stats.std):.2f}° (n = {stats.count})"
+                if stats.count else "none")
+
+    peaks = s.avalanche_peak_speed_ratio
+    lines = [f"{run.path}: {run.name}, {run.medium}, {s.rotation_rpm:g} rpm, {analysis.time.size} snapshots "
+             f"over {analysis.time[-1] - analysis.time[0]:.3g} s, status {run.status}",
+             f"  bed angle {angle(s.bed_angle)}; static {angle(s.static_angle)}; dynamic {angle(s.dynamic_angle)}",
+             f"  δ/d = {s.thickness_in_diameters:.2f}; U_surface/ΩR = {s.surface_speed_ratio:.2f} (mean profile max); "
+             f"avalanche peaks {peaks.mean:.2f} ± {peaks.std:.2f} (n = {peaks.count})",
+             f"  layer flux / rigid-rotation flux = {s.flux_ratio:.2f}"]
+    if run.status != "complete":
+        lines.append(f"  note: run status is {run.status!r}; analysed its {analysis.time.size} finished snapshots")
+    return lines
+
+
+def run_analyze(args: argparse.Namespace) -> int:
+    from warp_tumbler.cli import UserError
+
+    try:
+        settings = settings_from_args(args)
+        settings.validate()
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    if args.report:
+        from warp_tumbler.report import ensure_matplotlib
+
+        try:
+            ensure_matplotlib()  # fail before the work, not after
+        except ImportError as e:
+            raise UserError(str(e)) from None
+    results = []
+    for path in args.runs:
+        try:
+            run = read_run(path)
+            analysis = analyze_run(run, settings)
+            if not args.no_write:
+                write_analysis(run.path, analysis)
+        except RunFileError as e:
+            raise UserError(str(e)) from None
+        except ValueError as e:
+            raise UserError(f"{path}: {e}") from None
+        print("\n".join(summary_lines(run, analysis)))
+        results.append((run, analysis))
+    if args.report:
+        from warp_tumbler.report import write_report
+
+        report = write_report(Path(args.report), results)
+        print(f"report: {report}")
+    if len(results) > 1:
+        from warp_tumbler.report import table_1_markdown
+
+        print()
+        print(table_1_markdown(results))
+    sys.stdout.flush()
+    return 0

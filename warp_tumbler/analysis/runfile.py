@@ -1,0 +1,150 @@
+"""Reading a run file (docs/FORMAT.md) and writing its /analysis group.
+
+Reading never modifies the file. Writing opens the finished file in append mode and touches only
+/analysis: an existing /analysis is unlinked and written afresh; /snapshots, /scene, /particles and
+the root attributes are left as they are. (HDF5 does not reclaim the space of an unlinked group;
+`h5repack` does, if repeated analyses ever make that matter.)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from warp_tumbler.analysis.core import RunAnalysis
+
+ANALYSIS_GROUP = "analysis"
+ANALYSIS_FORMAT = "warp-tumbler-analysis"
+ANALYSIS_FORMAT_VERSION = 1
+
+
+class RunFileError(Exception):
+    """A run file that cannot be read or written as asked (missing, not a run, still being written)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunData:
+    """The parts of a run file the analysis reads."""
+
+    path: Path
+    name: str
+    """Scene name (/scene attrs name), else the file's stem."""
+    medium: str
+    """'air' or 'oil' (see run_medium)."""
+    status: str
+    """/ attrs status: 'complete', 'interrupted', 'failed: …', 'running' or 'unknown'."""
+    drum_radius: float
+    """[m]"""
+    drum_width: float
+    """[m]"""
+    angular_velocity: float
+    """[rad/s], + counter-clockwise about +z."""
+    gravity: np.ndarray
+    """(3,) [m/s²]"""
+    radius: np.ndarray
+    """(N,) [m]"""
+    time: np.ndarray
+    """(T,) [s]: finished snapshots only."""
+    position: np.ndarray
+    """(T, N, 3) [m]"""
+    velocity: np.ndarray
+    """(T, N, 3) [m/s]"""
+
+    @property
+    def rotation_rpm(self) -> float:
+        return self.angular_velocity * 60.0 / (2.0 * np.pi)
+
+
+def run_medium(resolved: dict, name: str) -> str:
+    """'oil' for a run with a liquid, else 'air'.
+
+    Provisional until the liquid solver fixes its scene key: a non-empty [liquid] or [fluid] table
+    in the resolved scene, or 'oil' in the scene name, marks a liquid run.
+    """
+    for key in ("liquid", "fluid"):
+        if isinstance(resolved.get(key), dict) and resolved[key]:
+            return "oil"
+    return "oil" if "oil" in name.lower() else "air"
+
+
+def _open_for_reading(path: Path) -> h5py.File:
+    if not path.is_file():
+        raise RunFileError(f"{path}: no such run file")
+    try:
+        return h5py.File(path, "r")
+    except OSError:
+        pass
+    try:  # a simulator still writing the file holds it in SWMR mode
+        return h5py.File(path, "r", swmr=True)
+    except OSError as e:
+        raise RunFileError(f"{path}: not a readable HDF5 file ({e})") from None
+
+
+def read_run(path: str | Path) -> RunData:
+    """Read a run's scene numbers and finished snapshots (the length of /snapshots/time)."""
+    path = Path(path)
+    with _open_for_reading(path) as f:
+        try:
+            scene = f["scene"].attrs
+            snapshots = f["snapshots"]
+            count = snapshots["time"].shape[0]
+            resolved = json.loads(scene["resolved_json"]) if "resolved_json" in scene else {}
+            name = str(scene.get("name", path.stem))
+            data = RunData(
+                path=path, name=name, medium=run_medium(resolved, name), status=str(f.attrs.get("status", "unknown")),
+                drum_radius=float(scene["drum_radius"]), drum_width=float(scene["drum_width"]),
+                angular_velocity=float(scene["angular_velocity"]),
+                gravity=np.asarray(scene.get("gravity", (0.0, -9.81, 0.0)), dtype=np.float64),
+                radius=np.asarray(f["particles/radius"][...], dtype=np.float64),
+                time=np.asarray(snapshots["time"][:count], dtype=np.float64),
+                position=np.asarray(snapshots["position"][:count], dtype=np.float64),
+                velocity=np.asarray(snapshots["velocity"][:count], dtype=np.float64))
+        except KeyError as e:
+            raise RunFileError(f"{path}: not a warp-tumbler run file (missing {e.args[0]!s}; see docs/FORMAT.md)") from None
+    if data.time.size == 0:
+        raise RunFileError(f"{path}: holds no finished snapshot")
+    return data
+
+
+def _write_dataclass(group: h5py.Group, value) -> None:
+    """Arrays become datasets, numbers and strings attributes, nested dataclasses sub-groups."""
+    for field in dataclasses.fields(value):
+        item = getattr(value, field.name)
+        if dataclasses.is_dataclass(item):
+            _write_dataclass(group.create_group(field.name), item)
+        elif isinstance(item, np.ndarray):
+            group.create_dataset(field.name, data=item)
+        elif item is not None:
+            group.attrs[field.name] = item
+
+
+def write_analysis(path: str | Path, analysis: RunAnalysis) -> None:
+    """Write `analysis` into the run file's /analysis group, replacing an existing one."""
+    from warp_tumbler import __version__
+
+    path = Path(path)
+    try:
+        f = h5py.File(path, "a")
+    except OSError as e:
+        raise RunFileError(f"{path}: cannot open for writing ({e}); is the simulator still writing it? "
+                           "(--no-write analyses without writing)") from None
+    with f:
+        if ANALYSIS_GROUP in f:
+            del f[ANALYSIS_GROUP]
+        group = f.create_group(ANALYSIS_GROUP)
+        group.attrs["format"] = ANALYSIS_FORMAT
+        group.attrs["format_version"] = ANALYSIS_FORMAT_VERSION
+        group.attrs["package_version"] = __version__
+        group.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+        group.attrs["command"] = " ".join(sys.argv)
+        _write_dataclass(group, analysis)
+        _write_dataclass(group.create_group("summary"), analysis.summary())
+        mass_flux = group["mass_flux"]
+        mass_flux.attrs["ratio"] = analysis.mass_flux.ratio

@@ -1,0 +1,255 @@
+"""The analysis report: markdown, PNG figures (matplotlib, Agg backend) and Table 1 beside the seed's.
+
+matplotlib is imported only when a figure is drawn, so analysis without --report needs none;
+`table_1_markdown` needs none either.
+"""
+
+from __future__ import annotations
+
+import datetime
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+
+from warp_tumbler.analysis.core import SEED_TABLE_1, RunAnalysis, seed_row
+from warp_tumbler.analysis.runfile import RunData
+
+MEDIA = ("air", "oil")
+INSTALL_HINT = "the report needs matplotlib: pip install -e '.[plot]' (or pip install matplotlib)"
+
+
+def ensure_matplotlib():
+    """The pyplot module on the Agg backend; ImportError with the install command if it is missing."""
+    try:
+        import matplotlib
+    except ImportError:
+        raise ImportError(INSTALL_HINT) from None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _number(value: float, digits: int = 2) -> str:
+    return "—" if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
+
+
+def _spread(stats, scale: float = 1.0, digits: int = 2, unit: str = "") -> str:
+    """'mean ± std unit (n = k)' of SampleStatistics, times scale."""
+    if stats.count == 0:
+        return "none"
+    std = f" ± {stats.std * scale:.{digits}f}" if np.isfinite(stats.std) else ""
+    return f"{stats.mean * scale:.{digits}f}{std}{unit} (n = {stats.count})"
+
+
+def run_labels(results) -> list[str]:
+    """A short unique label per run (scene name, else file stem), safe as a file name."""
+    labels = []
+    for run, _ in results:
+        base = re.sub(r"[^A-Za-z0-9_.-]+", "_", run.name or run.path.stem)
+        label, n = base, 1
+        while label in labels:
+            n += 1
+            label = f"{base}-{n}"
+        labels.append(label)
+    return labels
+
+
+def table_1_markdown(results: list[tuple[RunData, RunAnalysis]]) -> str:
+    """The seed's Table 1 layout, each run's numbers beside the seed's, air and oil side by side.
+
+    U_surface/ΩR is given twice: the maximum of the time-averaged profile (the rule of DESIGN.md
+    section 6) and the mean ± std of the avalanche peak speeds (what the seed's 2 and 5 rpm values
+    look like).
+    """
+    by_rpm: dict[float, dict[str, list]] = {}
+    for run, analysis in results:
+        rpm = round(abs(run.rotation_rpm), 2)
+        by_rpm.setdefault(rpm, {m: [] for m in MEDIA})[run.medium if run.medium in MEDIA else "air"].append(
+            analysis.summary())
+    for _, rpm in SEED_TABLE_1:
+        by_rpm.setdefault(rpm, {m: [] for m in MEDIA})
+    header = ["rpm"]
+    for m in MEDIA:
+        header += [f"δ/d {m}", "seed"]
+    for m in MEDIA:
+        header += [f"U/ΩR {m}: profile max", "avalanche peaks", "seed"]
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    for rpm in sorted(by_rpm):
+        runs = by_rpm[rpm]
+        for i in range(max(1, *(len(v) for v in runs.values()))):
+            cells = [f"{rpm:g}"]
+            seeds = {m: seed_row(m, rpm) for m in MEDIA}
+            for m in MEDIA:
+                s = runs[m][i] if i < len(runs[m]) else None
+                cells += [_number(s.thickness_in_diameters) if s else "—",
+                          _number(seeds[m].thickness_in_diameters) if seeds[m] else "—"]
+            for m in MEDIA:
+                s = runs[m][i] if i < len(runs[m]) else None
+                cells += [_number(s.surface_speed_ratio) if s else "—",
+                          _spread(s.avalanche_peak_speed_ratio) if s else "—",
+                          _number(seeds[m].surface_speed_ratio) if seeds[m] else "—"]
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_angle_series(plt, path: Path, run: RunData, analysis: RunAnalysis) -> None:
+    """Bed angle against time with the static (peak) and dynamic (trough) angles; surface speed below."""
+    a, t = analysis.avalanches, analysis.time
+    angle = np.degrees(analysis.surface.angle)
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True, height_ratios=(3, 2))
+    top.plot(t, angle, lw=1, color="0.3", label="bed angle")
+    top.plot(t[a.peak_index], angle[a.peak_index], "v", color="tab:red",
+             label=f"static {_spread(a.static_angle, 180 / math.pi, 1, '°')}")
+    top.plot(t[a.trough_index], angle[a.trough_index], "^", color="tab:blue",
+             label=f"dynamic {_spread(a.dynamic_angle, 180 / math.pi, 1, '°')}")
+    top.set_ylabel("bed angle [°]")
+    top.legend(fontsize=8, loc="best")
+    top.set_title(f"{run.name}: {run.medium}, {abs(run.rotation_rpm):g} rpm")
+    speed = analysis.surface_speed.series / analysis.rigid_speed
+    bottom.plot(t, speed, lw=1, color="0.3", label="surface speed (band below the surface)")
+    if a.start_index.size:
+        peak_at = [s + int(np.nanargmax(speed[s:e + 1])) if np.isfinite(speed[s:e + 1]).any() else s
+                   for s, e in zip(a.start_index, a.end_index)]
+        bottom.plot(t[peak_at], analysis.surface_speed.avalanche_peak / analysis.rigid_speed, "o",
+                    color="tab:red", ms=4, label="avalanche peaks")
+    bottom.axhline(analysis.layer.surface_speed / analysis.rigid_speed, color="tab:green", ls="--", lw=1,
+                   label="mean profile max")
+    bottom.set_xlabel("time [s]")
+    bottom.set_ylabel("U / ΩR")
+    bottom.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_profiles(plt, path: Path, entries) -> None:
+    """Time-averaged streamwise velocity / ΩR against height above the drum axis (/ d), seed Fig. 4 style.
+
+    entries: [(label, analysis)]. Each run's mean surface (dashed) and layer base (dotted) are marked;
+    the thin grey line is rigid rotation, u = Ω·height.
+    """
+    fig, ax = plt.subplots(figsize=(5.5, 6))
+    for k, (label, analysis) in enumerate(entries):
+        p, d = analysis.profile, analysis.particle_diameter
+        color = f"C{k % 10}"
+        good = p.well_sampled
+        ax.plot(p.velocity[good] / analysis.rigid_speed, p.height[good] / d, "o-", ms=3, color=color, label=label)
+        box = analysis.sliding_box
+        ax.plot(box.velocity / analysis.rigid_speed, box.height / d, lw=0.8, alpha=0.5, color=color)
+        ax.axhline(analysis.layer.surface_height / d, color=color, ls="--", lw=0.8)
+        ax.axhline(analysis.layer.zero_velocity_height / d, color=color, ls=":", lw=0.8)
+    first = entries[0][1]
+    radius_d = first.drum_radius / first.particle_diameter
+    ax.plot([-1, 1], [-radius_d, radius_d], color="0.6", lw=0.8, label="rigid rotation")
+    ax.axvline(0.0, color="0.8", lw=0.8)
+    ax.set_xlabel("streamwise velocity / ΩR (downhill +)")
+    ax.set_ylabel("height above drum axis, normal to the bed / d")
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title("time-averaged velocity in the strip (-- surface, ··· layer base)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_table_1(plt, path: Path, results) -> None:
+    """δ/d and U_surface/ΩR against rpm: the runs (profile max and avalanche peaks) beside the seed."""
+    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 4))
+    marks = {"air": "o", "oil": "s"}
+    colors = {"air": "tab:blue", "oil": "tab:orange"}
+    for m in MEDIA:
+        seed = sorted((rpm, row) for (medium, rpm), row in SEED_TABLE_1.items() if medium == m)
+        rpms = [r for r, _ in seed]
+        left.plot(rpms, [row.thickness_in_diameters for _, row in seed], "x--", color=colors[m], label=f"seed {m}")
+        right.plot(rpms, [row.surface_speed_ratio for _, row in seed], "x--", color=colors[m], label=f"seed {m}")
+    labelled = set()
+    for run, analysis in results:
+        m = run.medium if run.medium in MEDIA else "air"
+        s, rpm = analysis.summary(), abs(run.rotation_rpm)
+        label = None if m in labelled else f"this code, {m}"
+        labelled.add(m)
+        left.plot(rpm, s.thickness_in_diameters, marks[m], color=colors[m], label=label)
+        right.plot(rpm, s.surface_speed_ratio, marks[m], color=colors[m], label=label)
+        peaks = s.avalanche_peak_speed_ratio
+        if peaks.count:
+            right.errorbar(rpm, peaks.mean, yerr=peaks.std if np.isfinite(peaks.std) else None, fmt=marks[m],
+                           mfc="none", color=colors[m], capsize=3)
+    left.set_xlabel("rpm")
+    left.set_ylabel("δ / d")
+    right.set_xlabel("rpm")
+    right.set_ylabel("U_surface / ΩR")
+    right.set_yscale("log")
+    left.legend(fontsize=8)
+    right.legend(fontsize=8, title="filled: profile max, open: avalanche peaks", title_fontsize=7)
+    fig.suptitle("Table 1: this code (markers) beside the seed (x)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run_section(label: str, run: RunData, analysis: RunAnalysis) -> list[str]:
+    s, f, d = analysis.summary(), analysis.mass_flux, analysis.particle_diameter
+    deg = 180.0 / math.pi
+    span = analysis.time[-1] - analysis.time[0]
+    return [
+        f"### {label}", "",
+        f"`{run.path}`: scene {run.name}, {run.medium}, {s.rotation_rpm:g} rpm, {analysis.time.size} snapshots "
+        f"from t = {analysis.time[0]:.3g} s over {span:.3g} s ({span * abs(s.rotation_rpm) / 60:.2f} drum turns), "
+        f"run status {run.status}.", "",
+        "| quantity | value |", "| --- | --- |",
+        f"| bed angle, all snapshots [°] | {_spread(s.bed_angle, deg)} |",
+        f"| static angle of repose [°] | {_spread(s.static_angle, deg)} |",
+        f"| dynamic angle of repose [°] | {_spread(s.dynamic_angle, deg)} |",
+        f"| angle noise (robust) / hysteresis [°] | {_number(analysis.avalanches.angle_noise * deg)} / "
+        f"{_number(analysis.avalanches.min_drop * deg)} |",
+        f"| surface height at the drum centre [d] | {_number(analysis.layer.surface_height / d)} |",
+        f"| layer base (least mean speed) [d] | {_number(analysis.layer.zero_velocity_height / d)} |",
+        f"| δ/d | {_number(s.thickness_in_diameters)} |",
+        f"| U_surface/ΩR, mean profile max | {_number(s.surface_speed_ratio)} |",
+        f"| U_surface/ΩR, avalanche peaks | {_spread(s.avalanche_peak_speed_ratio)}, median "
+        f"{_number(s.avalanche_peak_speed_ratio_median)} |",
+        f"| layer flux [m²/s] | {f.layer_flux:.4g} |",
+        f"| bed flux below the base [m²/s] | {f.bed_flux:.4g} |",
+        f"| bed solid fraction | {_number(f.bed_solid_fraction, 3)} |",
+        f"| rigid-rotation flux φΩ(R² − h₀² − w²/3)/2 [m²/s] | {f.rigid_rotation_flux:.4g} |",
+        f"| seed's φΩ(R² − δ²)/2 [m²/s] | {f.seed_formula_flux:.4g} |",
+        f"| layer flux / rigid-rotation flux | {_number(f.ratio)} |", "",
+        f"![bed angle]({label}_angle.png)", "", f"![profile]({label}_profile.png)", ""]
+
+
+def write_report(directory: Path, results: list[tuple[RunData, RunAnalysis]]) -> Path:
+    """Write report.md and its figures into `directory`; returns the markdown file's path."""
+    from warp_tumbler import __version__
+
+    plt = ensure_matplotlib()
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    labels = run_labels(results)
+    for label, (run, analysis) in zip(labels, results):
+        plot_angle_series(plt, directory / f"{label}_angle.png", run, analysis)
+        plot_profiles(plt, directory / f"{label}_profile.png", [(label, analysis)])
+    plot_profiles(plt, directory / "profiles.png", [(label, a) for label, (_, a) in zip(labels, results)])
+    plot_table_1(plt, directory / "table1.png", results)
+    settings = results[0][1].settings
+    d = results[0][1].particle_diameter
+    created = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    lines = [
+        "# warp-tumbler analysis", "",
+        f"Made {created} by warp-tumbler {__version__} (`warp-tumbler analyze`); method in docs/ANALYSIS.md. "
+        f"Settings (d = {d * 1e3:.4g} mm): surface fitted over the central {settings.fit_fraction:.0%} of the "
+        f"chord; avalanche hysteresis {math.degrees(settings.min_drop):.2g}°; strip {settings.strip_width / d:.3g} d "
+        f"wide, {settings.sublayer_count} sub-layers over 2R, aligned per {settings.strip_alignment}; sliding box "
+        f"{settings.box_height / d:.3g} d; surface band {settings.surface_band / d:.3g} d.", "",
+        "## Table 1 beside the seed", "",
+        "U/ΩR twice: the maximum of the time-averaged profile, and the mean ± std of the peak surface speed "
+        "of each avalanche. The seed's 2 and 5 rpm values are far above what a steady layer needs "
+        "(DESIGN.md section 1), so compare them with the avalanche peaks.", "",
+        table_1_markdown(results), "", "![Table 1](table1.png)", "", "![profiles](profiles.png)", "",
+        "## Runs", ""]
+    for label, (run, analysis) in zip(labels, results):
+        lines += run_section(label, run, analysis)
+    report = directory / "report.md"
+    report.write_text("\n".join(lines))
+    return report
