@@ -60,15 +60,20 @@ def test_bed_angle_independent_of_gravity_direction():
     np.testing.assert_allclose(np.degrees(turned.surface.angle), np.degrees(upright.surface.angle), atol=1e-6)
 
 
-@pytest.mark.parametrize("rpm", [5.0, -2.0])
-def test_rigid_rotation_profile_is_omega_times_height(rpm):
+@pytest.mark.parametrize("rpm, alignment", [(5.0, "snapshot"), (-2.0, "snapshot"), (5.0, "mean")])
+def test_rigid_rotation_profile_is_omega_times_height(rpm, alignment):
     """Streamwise velocity of a rigidly turning bed is |Ω|·height (uphill below the axis) for both senses.
 
-    Tolerance |Ω|·Δ/2 with Δ = 2R/N_s the sub-layer height: the mean height of the centres in a
-    sub-layer can lie anywhere inside it, and the profile is plotted at its mid-height.
+    Rigid rotation gives Ω·height in a strip at any angle, so the strip fixed at the mean angle
+    must give it too. Tolerance |Ω|·Δ/2 with Δ = 2R/N_s the sub-layer height: the mean height of
+    the centres in a sub-layer can lie anywhere inside it, and the profile is plotted at its
+    mid-height.
     """
     time, position, velocity, omega, _ = turned_bed(rpm)
-    result = analyze(position, velocity, angular_velocity=omega, time=time)
+    result = analyze(position, velocity, angular_velocity=omega, time=time,
+                     settings=AnalysisSettings(strip_alignment=alignment))
+    if alignment == "mean":
+        np.testing.assert_allclose(result.strip_angle, np.mean(result.surface.angle), rtol=1e-12)
     p = result.profile
     good = p.well_sampled
     assert good.sum() >= 8
@@ -122,7 +127,9 @@ def test_linear_profile_gives_thickness_and_surface_speed():
     Uniformly spread centres (8 snapshots of 3000) below a plane 0.2 d under the axis, δ = 3.7 d.
     Tolerances: h₀ within 0.1 d (two box steps of d/20 plus sampling noise, seen ±0.03 d); the
     fitted surface within 0.1 d (Poisson roughness, seen +0.06 d), so δ within 0.15 d; the profile
-    maximum is the mean of the top sub-layer, u at its centres' mean height, within 1% (seen 0.3%);
+    maximum is the mean of the top sub-layer, u at its centres' mean height, within 1% (seen 0.3%),
+    and the profile at the surface lies between that and U_s (the interpolation clamps to the top
+    sub-layer when the surface is above its mid-height);
     a snapshot's surface speed is u at d/2 below the surface (band d): each within 5% (a snapshot's
     fitted surface scatters ±0.15 d, ±4% of u), their mean within 2.5% (the +0.06 d mean offset
     moves it 1.5%).
@@ -143,6 +150,8 @@ def test_linear_profile_gives_thickness_and_surface_speed():
     assert p.edges[top] < surface <= p.edges[top + 1]
     top_mean_height = 0.5 * (p.edges[top] + surface)  # centres fill the top sub-layer up to the surface
     assert layer.surface_speed == pytest.approx(speed * (top_mean_height - base) / thickness, rel=0.01)
+    # the profile at the fitted surface: between the top sub-layer's value and the prescribed U_s
+    assert speed * (top_mean_height - base) / thickness * 0.99 <= layer.speed_at_surface <= speed * 1.01
     band_speed = speed * (surface - 0.5 * D - base) / thickness
     np.testing.assert_allclose(result.surface_speed.series, band_speed, rtol=0.05)
     assert result.surface_speed.series.mean() == pytest.approx(band_speed, rel=0.025)
@@ -175,7 +184,7 @@ def test_mass_flux_check_on_consistent_flow():
     samples = strip_samples(plane.position, plane.velocity, volume, np.full(snapshots, angle), strip_width=2 * D,
                             drum_width=W)
     layer = FlowingLayer(surface_height=0.0, zero_velocity_height=base, thickness=thickness,
-                         surface_speed=np.nan, surface_speed_height=np.nan)
+                         surface_speed=np.nan, surface_speed_height=np.nan, speed_at_surface=np.nan)
     check = mass_flux_check(samples, layer, angular_velocity=omega, drum_radius=R)
     solid_fraction = count * volume[0] / (W * 0.5 * math.pi * R**2)
     assert check.bed_solid_fraction == pytest.approx(solid_fraction, rel=0.03)

@@ -207,7 +207,9 @@ def run_section(label: str, run: RunData, analysis: RunAnalysis) -> list[str]:
         f"| surface height at the drum centre [d] | {_number(analysis.layer.surface_height / d)} |",
         f"| layer base (least mean speed) [d] | {_number(analysis.layer.zero_velocity_height / d)} |",
         f"| δ/d | {_number(s.thickness_in_diameters)} |",
-        f"| U_surface/ΩR, mean profile max | {_number(s.surface_speed_ratio)} |",
+        f"| U_surface/ΩR, mean profile max (at height {_number(analysis.layer.surface_speed_height / d)} d) | "
+        f"{_number(s.surface_speed_ratio)} |",
+        f"| mean profile at the mean surface / ΩR | {_number(s.speed_at_surface_ratio)} |",
         f"| U_surface/ΩR, avalanche peaks | {_spread(s.avalanche_peak_speed_ratio)}, median "
         f"{_number(s.avalanche_peak_speed_ratio_median)} |",
         f"| layer flux [m²/s] | {f.layer_flux:.4g} |",

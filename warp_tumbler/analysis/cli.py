@@ -9,6 +9,7 @@ from pathlib import Path
 
 from warp_tumbler.analysis.core import AnalysisSettings, RunAnalysis, analyze_snapshots
 from warp_tumbler.analysis.runfile import RunData, RunFileError, read_run, write_analysis
+from warp_tumbler.errors import UserError
 
 
 def add_cli(subparsers) -> None:
@@ -71,8 +72,6 @@ def summary_lines(run: RunData, analysis: RunAnalysis) -> list[str]:
 
 
 def run_analyze(args: argparse.Namespace) -> int:
-    from warp_tumbler.cli import UserError
-
     try:
         settings = settings_from_args(args)
         settings.validate()

@@ -124,6 +124,8 @@ class Summary:
     """δ/d."""
     surface_speed_ratio: float
     """U_surface/ΩR from the time-averaged profile's maximum."""
+    speed_at_surface_ratio: float
+    """The time-averaged profile at the mean surface height / ΩR."""
     avalanche_peak_speed_ratio: SampleStatistics
     """Avalanche peak surface speeds / ΩR."""
     avalanche_peak_speed_ratio_median: float
@@ -171,6 +173,7 @@ class RunAnalysis:
             bed_angle=SampleStatistics.of(self.surface.angle),
             thickness_in_diameters=self.layer.thickness / self.particle_diameter,
             surface_speed_ratio=self.layer.surface_speed / self.rigid_speed,
+            speed_at_surface_ratio=self.layer.speed_at_surface / self.rigid_speed,
             avalanche_peak_speed_ratio=SampleStatistics.of(peaks),
             avalanche_peak_speed_ratio_median=float(np.median(peaks)) if peaks.size else np.nan,
             flux_ratio=self.mass_flux.ratio)

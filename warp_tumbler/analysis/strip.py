@@ -91,6 +91,10 @@ class FlowingLayer:
     """[m/s]: largest mean velocity of the time-averaged profile (well-sampled sub-layers)."""
     surface_speed_height: float
     """[m]: mid-height of the sub-layer holding it."""
+    speed_at_surface: float
+    """[m/s]: the time-averaged profile at the mean surface height (linear between well-sampled
+    sub-layers). Less sensitive to N_s than the maximum, which often sits in a sparse sub-layer
+    above the mean surface, filled by spheres hopping over the bed."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -205,10 +209,11 @@ def flowing_layer(profile: VelocityProfile, box: SlidingBox, *, surface_height: 
     if good.any():
         top = int(np.nanargmax(np.where(good, profile.velocity, np.nan)))
         speed, speed_height = float(profile.velocity[top]), float(profile.height[top])
+        at_surface = float(np.interp(surface_height, profile.height[good], profile.velocity[good]))
     else:
-        speed = speed_height = np.nan
+        speed = speed_height = at_surface = np.nan
     return FlowingLayer(surface_height=surface_height, zero_velocity_height=zero, thickness=surface_height - zero,
-                        surface_speed=speed, surface_speed_height=speed_height)
+                        surface_speed=speed, surface_speed_height=speed_height, speed_at_surface=at_surface)
 
 
 def surface_speed_series(samples: StripSamples, surface_height: np.ndarray, *, band: float) -> np.ndarray:
