@@ -250,3 +250,33 @@ def test_report_and_table_over_several_runs(analyze_cli, tmp_path, capsys):
         assert (report_dir / png).stat().st_size > 1000
         assert f"({png})" in report
     assert "| 5 |" in out  # the side-by-side table is printed too
+
+
+def test_reads_what_the_simulator_writes(tmp_path, device):
+    """The simulator's own file (tiny built-in scene, 0.2 s) analyses end to end and keeps its snapshots.
+
+    Guards the reader against drift from warp_tumbler.output: the numbers of a 0.2 s spin-up mean
+    nothing; a finite bed angle in every snapshot and an untouched run are the check.
+    """
+    path = tmp_path / "tiny.h5"
+    assert cli.main(["simulate", "test_tiny", "--device", device, "--out", str(path), "--quiet"]) == 0
+    before = file_digest(path)
+    assert cli.main(["analyze", str(path)]) == 0
+    assert file_digest(path) == before
+    with h5py.File(path, "r") as f:
+        assert np.all(np.isfinite(f["analysis/surface/angle"][...]))
+        assert f["analysis/surface/angle"].shape == f["snapshots/time"].shape
+
+
+def test_without_matplotlib(analyze_cli, run_2rpm, monkeypatch, capsys, tmp_path):
+    """No matplotlib: analysis still runs; --report is refused before any work, naming the install command."""
+    import sys
+
+    for name in [n for n in sys.modules if n == "matplotlib" or n.startswith("matplotlib.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # makes `import matplotlib` raise ImportError
+    path, _, _ = run_2rpm
+    assert analyze_cli(["analyze", str(path)]) == 0
+    assert analyze_cli(["analyze", str(path), "--report", str(tmp_path / "report")]) == 2
+    assert "pip install -e '.[plot]'" in capsys.readouterr().err
+    assert not (tmp_path / "report").exists()

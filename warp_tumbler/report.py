@@ -32,11 +32,11 @@ def ensure_matplotlib():
     return plt
 
 
-def _number(value: float, digits: int = 2) -> str:
+def format_number(value: float, digits: int = 2) -> str:
     return "—" if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
 
 
-def _spread(stats, scale: float = 1.0, digits: int = 2, unit: str = "") -> str:
+def format_spread(stats, scale: float = 1.0, digits: int = 2, unit: str = "") -> str:
     """'mean ± std unit (n = k)' of SampleStatistics, times scale."""
     if stats.count == 0:
         return "none"
@@ -84,13 +84,13 @@ def table_1_markdown(results: list[tuple[RunData, RunAnalysis]]) -> str:
             seeds = {m: seed_row(m, rpm) for m in MEDIA}
             for m in MEDIA:
                 s = runs[m][i] if i < len(runs[m]) else None
-                cells += [_number(s.thickness_in_diameters) if s else "—",
-                          _number(seeds[m].thickness_in_diameters) if seeds[m] else "—"]
+                cells += [format_number(s.thickness_in_diameters) if s else "—",
+                          format_number(seeds[m].thickness_in_diameters) if seeds[m] else "—"]
             for m in MEDIA:
                 s = runs[m][i] if i < len(runs[m]) else None
-                cells += [_number(s.surface_speed_ratio) if s else "—",
-                          _spread(s.avalanche_peak_speed_ratio) if s else "—",
-                          _number(seeds[m].surface_speed_ratio) if seeds[m] else "—"]
+                cells += [format_number(s.surface_speed_ratio) if s else "—",
+                          format_spread(s.avalanche_peak_speed_ratio) if s else "—",
+                          format_number(seeds[m].surface_speed_ratio) if seeds[m] else "—"]
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -102,9 +102,9 @@ def plot_angle_series(plt, path: Path, run: RunData, analysis: RunAnalysis) -> N
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True, height_ratios=(3, 2))
     top.plot(t, angle, lw=1, color="0.3", label="bed angle")
     top.plot(t[a.peak_index], angle[a.peak_index], "v", color="tab:red",
-             label=f"static {_spread(a.static_angle, 180 / math.pi, 1, '°')}")
+             label=f"static {format_spread(a.static_angle, 180 / math.pi, 1, '°')}")
     top.plot(t[a.trough_index], angle[a.trough_index], "^", color="tab:blue",
-             label=f"dynamic {_spread(a.dynamic_angle, 180 / math.pi, 1, '°')}")
+             label=f"dynamic {format_spread(a.dynamic_angle, 180 / math.pi, 1, '°')}")
     top.set_ylabel("bed angle [°]")
     top.legend(fontsize=8, loc="best")
     top.set_title(f"{run.name}: {run.medium}, {abs(run.rotation_rpm):g} rpm")
@@ -199,25 +199,25 @@ def run_section(label: str, run: RunData, analysis: RunAnalysis) -> list[str]:
         f"from t = {analysis.time[0]:.3g} s over {span:.3g} s ({span * abs(s.rotation_rpm) / 60:.2f} drum turns), "
         f"run status {run.status}.", "",
         "| quantity | value |", "| --- | --- |",
-        f"| bed angle, all snapshots [°] | {_spread(s.bed_angle, deg)} |",
-        f"| static angle of repose [°] | {_spread(s.static_angle, deg)} |",
-        f"| dynamic angle of repose [°] | {_spread(s.dynamic_angle, deg)} |",
-        f"| angle noise (robust) / hysteresis [°] | {_number(analysis.avalanches.angle_noise * deg)} / "
-        f"{_number(analysis.avalanches.min_drop * deg)} |",
-        f"| surface height at the drum centre [d] | {_number(analysis.layer.surface_height / d)} |",
-        f"| layer base (least mean speed) [d] | {_number(analysis.layer.zero_velocity_height / d)} |",
-        f"| δ/d | {_number(s.thickness_in_diameters)} |",
-        f"| U_surface/ΩR, mean profile max (at height {_number(analysis.layer.surface_speed_height / d)} d) | "
-        f"{_number(s.surface_speed_ratio)} |",
-        f"| mean profile at the mean surface / ΩR | {_number(s.speed_at_surface_ratio)} |",
-        f"| U_surface/ΩR, avalanche peaks | {_spread(s.avalanche_peak_speed_ratio)}, median "
-        f"{_number(s.avalanche_peak_speed_ratio_median)} |",
+        f"| bed angle, all snapshots [°] | {format_spread(s.bed_angle, deg)} |",
+        f"| static angle of repose [°] | {format_spread(s.static_angle, deg)} |",
+        f"| dynamic angle of repose [°] | {format_spread(s.dynamic_angle, deg)} |",
+        f"| angle noise (robust) / hysteresis [°] | {format_number(analysis.avalanches.angle_noise * deg)} / "
+        f"{format_number(analysis.avalanches.min_drop * deg)} |",
+        f"| surface height at the drum centre [d] | {format_number(analysis.layer.surface_height / d)} |",
+        f"| layer base (least mean speed) [d] | {format_number(analysis.layer.zero_velocity_height / d)} |",
+        f"| δ/d | {format_number(s.thickness_in_diameters)} |",
+        f"| U_surface/ΩR, mean profile max (at height {format_number(analysis.layer.surface_speed_height / d)} d) | "
+        f"{format_number(s.surface_speed_ratio)} |",
+        f"| mean profile at the mean surface / ΩR | {format_number(s.speed_at_surface_ratio)} |",
+        f"| U_surface/ΩR, avalanche peaks | {format_spread(s.avalanche_peak_speed_ratio)}, median "
+        f"{format_number(s.avalanche_peak_speed_ratio_median)} |",
         f"| layer flux [m²/s] | {f.layer_flux:.4g} |",
         f"| bed flux below the base [m²/s] | {f.bed_flux:.4g} |",
-        f"| bed solid fraction | {_number(f.bed_solid_fraction, 3)} |",
+        f"| bed solid fraction | {format_number(f.bed_solid_fraction, 3)} |",
         f"| rigid-rotation flux φΩ(R² − h₀² − w²/3)/2 [m²/s] | {f.rigid_rotation_flux:.4g} |",
         f"| seed's φΩ(R² − δ²)/2 [m²/s] | {f.seed_formula_flux:.4g} |",
-        f"| layer flux / rigid-rotation flux | {_number(f.ratio)} |", "",
+        f"| layer flux / rigid-rotation flux | {format_number(f.ratio)} |", "",
         f"![bed angle]({label}_angle.png)", "", f"![profile]({label}_profile.png)", ""]
 
 

@@ -53,19 +53,18 @@ def analyze_run(run: RunData, settings: AnalysisSettings) -> RunAnalysis:
 
 def summary_lines(run: RunData, analysis: RunAnalysis) -> list[str]:
     """A few lines per run for the terminal."""
+    from warp_tumbler.report import format_number, format_spread
+
     s = analysis.summary()
-
-    def angle(stats):
-        return (f"{math.degrees(stats.mean):.2f} ± {math.degrees(stats.std):.2f}° (n = {stats.count})"
-                if stats.count else "none")
-
-    peaks = s.avalanche_peak_speed_ratio
+    deg = 180.0 / math.pi
     lines = [f"{run.path}: {run.name}, {run.medium}, {s.rotation_rpm:g} rpm, {analysis.time.size} snapshots "
              f"over {analysis.time[-1] - analysis.time[0]:.3g} s, status {run.status}",
-             f"  bed angle {angle(s.bed_angle)}; static {angle(s.static_angle)}; dynamic {angle(s.dynamic_angle)}",
-             f"  δ/d = {s.thickness_in_diameters:.2f}; U_surface/ΩR = {s.surface_speed_ratio:.2f} (mean profile max); "
-             f"avalanche peaks {peaks.mean:.2f} ± {peaks.std:.2f} (n = {peaks.count})",
-             f"  layer flux / rigid-rotation flux = {s.flux_ratio:.2f}"]
+             f"  bed angle {format_spread(s.bed_angle, deg, unit='°')}; static {format_spread(s.static_angle, deg, unit='°')}; "
+             f"dynamic {format_spread(s.dynamic_angle, deg, unit='°')}",
+             f"  δ/d = {format_number(s.thickness_in_diameters)}; U_surface/ΩR = {format_number(s.surface_speed_ratio)} "
+             f"(mean profile max), {format_number(s.speed_at_surface_ratio)} (at the mean surface); avalanche peaks "
+             f"{format_spread(s.avalanche_peak_speed_ratio)}",
+             f"  layer flux / rigid-rotation flux = {format_number(s.flux_ratio)}"]
     if run.status != "complete":
         lines.append(f"  note: run status is {run.status!r}; analysed its {analysis.time.size} finished snapshots")
     return lines

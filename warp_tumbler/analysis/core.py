@@ -206,6 +206,8 @@ def analyze_snapshots(time: np.ndarray, position: np.ndarray, velocity: np.ndarr
                                 fit_fraction=settings.fit_fraction,
                                 surface_solid_fraction=settings.surface_solid_fraction,
                                 grid_spacing=settings.grid_spacing, smoothing_length=settings.smoothing_length)
+    if not np.isfinite(surface.angle).any():
+        raise ValueError("no free surface found in any snapshot (too few spheres, or the drum full?)")
     avalanches = detect_avalanches(surface.angle, min_drop=settings.min_drop)
 
     if settings.strip_alignment == "mean":

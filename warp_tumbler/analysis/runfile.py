@@ -133,8 +133,10 @@ def write_analysis(path: str | Path, analysis: RunAnalysis) -> None:
     try:
         f = h5py.File(path, "a")
     except OSError as e:
-        raise RunFileError(f"{path}: cannot open for writing ({e}); is the simulator still writing it? "
-                           "(--no-write analyses without writing)") from None
+        raise RunFileError(
+            f"{path}: cannot open for writing ({e}). If the simulator is still writing it, wait, or analyse "
+            "with --no-write; if its writer was killed, `h5clear -s FILE` (package hdf5-tools) clears the "
+            "open-for-writing mark HDF5 left in it") from None
     with f:
         if ANALYSIS_GROUP in f:
             del f[ANALYSIS_GROUP]
