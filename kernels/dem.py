@@ -151,11 +151,14 @@ def wall_contact(
     normal = wp.vec3(0.0)
     point = wp.vec3(x)
     if wall == WALL_CYLINDER:
-        rho = wp.sqrt(x[0] * x[0] + x[1] * x[1])
-        overlap = wp.float32(rho + wp.float64(radius) - wp.float64(drum.radius))
-        if rho > wp.float64(0.0):
+        rho_squared = x[0] * x[0] + x[1] * x[1]
+        inner = wp.float64(drum.radius - radius)
+        overlap = -1.0
+        if rho_squared > inner * inner:  # touching: only then the root
+            rho = wp.sqrt(rho_squared)
+            overlap = wp.float32(rho - inner)
             normal = wp.vec3(wp.float32(x[0] / rho), wp.float32(x[1] / rho), 0.0)
-        point = wp.vec3(drum.radius * normal[0], drum.radius * normal[1], point[2])
+            point = wp.vec3(drum.radius * normal[0], drum.radius * normal[1], point[2])
     elif wall == WALL_PLATE_LOW:
         overlap = wp.float32(wp.float64(radius) - x[2])
         normal = wp.vec3(0.0, 0.0, -1.0)
@@ -217,10 +220,13 @@ def dem_substep(
     for k in range(neighbour_count[i]):
         j = neighbour_partner[k, i]
         offset = positions[j] - x
-        distance = wp.length(offset)
         r_j = radius[j]
-        overlap = wp.float32(wp.float64(r + r_j) - distance)
-        if overlap > 0.0 and distance > wp.float64(0.0):
+        reach = wp.float64(r + r_j)
+        distance_squared = wp.dot(offset, offset)
+        # most listed partners are not touching: test the square before taking a root
+        if distance_squared < reach * reach and distance_squared > wp.float64(0.0):
+            distance = wp.sqrt(distance_squared)
+            overlap = wp.float32(reach - distance)
             normal = wp.vec3(offset / distance)
             lever_i = (r - 0.5 * overlap) * normal
             lever_j = -(r_j - 0.5 * overlap) * normal

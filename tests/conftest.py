@@ -1,4 +1,4 @@
-"""Shared test setup: Warp quiet, on the CPU device (CI has no GPU).
+"""Shared test setup: Warp without its banner, on the CPU device (CI has no GPU).
 
 Set WARP_TUMBLER_TEST_DEVICE=cuda:0 to run the same tests on a GPU.
 """
@@ -8,7 +8,7 @@ import os
 import pytest
 import warp as wp
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_ERROR  # no banner or per-module compile lines
 wp.init()
 
 TEST_DEVICE = os.environ.get("WARP_TUMBLER_TEST_DEVICE", "cpu")

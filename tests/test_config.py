@@ -103,3 +103,13 @@ def test_file_errors(tmp_path):
     bad.write_text("[drum\ndiameter = 1")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(bad)
+
+
+def test_config_reference_is_current():
+    """docs/CONFIG.md is generated from the dataclasses; regenerate it when a key changes."""
+    from pathlib import Path
+
+    from warp_tumbler.config import reference_markdown
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "CONFIG.md"
+    assert doc.read_text() == reference_markdown(), "run: python -m warp_tumbler.config > docs/CONFIG.md"

@@ -368,3 +368,37 @@ def resolve_scene_path(path: str | Path) -> Path:
     near = difflib.get_close_matches(str(path), names, n=1)
     hint = f"; did you mean '{near[0]}'?" if near else f"; built-in scenes: {', '.join(names)}"
     raise ConfigError(f"scene file '{path}' not found{hint}")
+
+
+def reference_markdown() -> str:
+    """Every scene key with its type, default, unit, range and meaning (docs/CONFIG.md)."""
+    lines = ["# Scene file reference", "",
+             "Scenes are TOML files with the tables below (generated from `warp_tumbler/config.py` by",
+             "`python -m warp_tumbler.config > docs/CONFIG.md`; a test checks it is current). Units are SI",
+             "unless the key says otherwise. Unknown keys, wrong types and values out of range are refused",
+             "with the key and value named.", ""]
+    for section, cls in _SECTION_TYPES.items():
+        hints = get_type_hints(cls)
+        required = " (required)" if section in _REQUIRED_SECTIONS else ""
+        lines += [f"## [{section}]{required}", "", (cls.__doc__ or "").strip().split("\n")[0].split(": ", 1)[-1], "",
+                  "| key | type | default | unit | allowed | meaning |", "| --- | --- | --- | --- | --- | --- |"]
+        for f in dataclasses.fields(cls):
+            m = f.metadata
+            tp = hints[f.name]
+            base = getattr(tp, "__args__", None)
+            type_name = (" or ".join("none" if a is type(None) else a.__name__ for a in base) if base
+                         else tp.__name__).replace("tuple", "array").replace("none", "omitted")
+            if f.default is not dataclasses.MISSING:
+                default = "derived" if f.default is None else repr(f.default).replace("True", "true").replace("False", "false")
+            elif f.default_factory is not dataclasses.MISSING:
+                default = str(list(f.default_factory()))
+            else:
+                default = "required"
+            bounds = [f"{op} {m[k]}" for k, op in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")) if m.get(k) is not None]
+            lines.append(f"| `{f.name}` | {type_name} | {default} | {m.get('unit', '')} | {', '.join(bounds)} | {m.get('doc', '')} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(reference_markdown(), end="")

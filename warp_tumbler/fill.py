@@ -30,7 +30,7 @@ def lattice_fill(
 
     lattice_spacing and jitter are in sphere diameters.
     """
-    if 2.0 * jitter >= lattice_spacing - 1.0:
+    if jitter > 0.0 and 2.0 * jitter >= lattice_spacing - 1.0:
         raise ConfigError(
             f"[fill] jitter = {jitter!r}: must be below (lattice_spacing - 1)/2 = "
             f"{(lattice_spacing - 1.0) / 2.0:.4g} so that jittered spheres cannot overlap")

@@ -30,7 +30,7 @@ def pick_device(name: str) -> str:
 
     from warp_tumbler.errors import UserError
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_ERROR  # no banner or per-module compile lines
     wp.init()
     if name == "auto":
         return "cuda:0" if wp.is_cuda_available() else "cpu"

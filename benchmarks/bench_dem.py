@@ -1,0 +1,176 @@
+"""DEM benchmarks: the seed drum (simulated s per wall s) and large drums (particle-substeps/s),
+plus CPU-GPU agreement on a short run. Prints what ran, on which device, and accuracy beside speed.
+
+    python benchmarks/bench_dem.py drum  --scene air_5rpm --device cuda:0
+    python benchmarks/bench_dem.py large --count 100000 --device cuda:0
+    python benchmarks/bench_dem.py agree --make ref.npz          (here, on the CPU)
+    python benchmarks/bench_dem.py agree --check ref.npz --device cuda:0
+
+Each prints one JSON line (prefixed 'RESULT ') and, with --out, appends it to a JSON-lines file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+
+import numpy as np
+import warp as wp
+
+from warp_tumbler.config import config_from_dict, config_to_dict, load_config
+from warp_tumbler.simulation import Simulation
+
+
+def device_name(device: str) -> str:
+    return f"{device} ({wp.get_device(device).name})"
+
+
+def timed_blocks(sim: Simulation, blocks: int) -> float:
+    wp.synchronize_device(sim.device)
+    t0 = time.perf_counter()
+    sim.stepper.advance(blocks)
+    wp.synchronize_device(sim.device)
+    return time.perf_counter() - t0
+
+
+def emit(result: dict, out: str | None):
+    line = json.dumps(result)
+    print("RESULT " + line, flush=True)
+    if out:
+        with open(out, "a") as f:
+            f.write(line + "\n")
+
+
+def bench_drum(args):
+    """A seed scene after settling and `warm` s of drum rotation (flowing), timed over `measure` s."""
+    overrides = {"run.substeps_per_launch": args.substeps_per_launch}
+    for item in args.set:
+        key, value = item.split("=", 1)
+        overrides[key] = json.loads(value)
+    cfg = load_config(args.scene, overrides)
+    sim = Simulation(cfg, device=args.device, use_graph=not args.no_graph)
+    t0 = time.perf_counter()
+    fill = sim.settle()
+    settle_wall = time.perf_counter() - t0
+    block_time = sim.plan.block_time
+    sim.stepper.advance(max(1, round(args.warm / block_time)))
+    sim.stepper.take_max_overlap()
+    blocks = max(1, round(args.measure / block_time))
+    wall = timed_blocks(sim, blocks)
+    substeps = blocks * sim.plan.substeps_per_block
+    sim.check_flags(during="benchmark")
+    max_overlap = sim.stepper.take_max_overlap()
+    emit({
+        "bench": "drum", "scene": args.scene, "device": device_name(args.device), "graph": not args.no_graph,
+        "spheres": cfg.particles.count, "dt": sim.plan.dt, "substeps_per_launch": sim.plan.substeps_per_block,
+        "settled": fill.settled, "settle_sim_s": fill.settle_time, "settle_wall_s": settle_wall,
+        "measured_sim_s": substeps * sim.plan.dt, "wall_s": wall,
+        "sim_s_per_wall_s": substeps * sim.plan.dt / wall, "substeps_per_s": substeps / wall,
+        "us_per_substep": 1e6 * wall / substeps,
+        "particle_substeps_per_s": substeps * cfg.particles.count / wall,
+        "max_overlap_over_d": max_overlap / cfg.particles.diameter,
+        "contacts": sim.stepper.contact_count(), "overrides": args.set,
+        "mean_listed_neighbours": float(sim.state.neighbour_count.numpy().mean()),
+    }, args.out)
+
+
+def large_scene(count: int, *, fill_fraction: float = 0.3):
+    """`count` seed beads in a drum of the seed's diameter, made long enough for `fill_fraction`."""
+    seed = load_config("air_5rpm")
+    bead_volume = math.pi / 6.0 * seed.particles.diameter**3
+    width = count * bead_volume / (fill_fraction * math.pi * seed.drum.radius**2)
+    data = config_to_dict(seed)
+    data["scene"]["name"] = f"large_{count}"
+    data["drum"]["width"] = width
+    data["particles"]["count"] = count
+    # a touching lattice (no jitter) that gravity compresses: dense contacts from the first steps
+    data["fill"].update(lattice_spacing=1.0, jitter=0.0, settle=False)
+    data["run"]["duration"] = 1.0
+    data["output"]["record_start"] = 0.0
+    return config_from_dict(data)
+
+
+def bench_large(args):
+    """A dense lattice of `count` spheres collapsing under gravity in a long, turning drum."""
+    cfg = large_scene(args.count)
+    t0 = time.perf_counter()
+    sim = Simulation(cfg, device=args.device, use_graph=not args.no_graph)
+    sim.settle()  # settle = false: only sets t = 0 and the drive
+    build_wall = time.perf_counter() - t0
+    warm_blocks = max(1, args.warm_substeps // sim.plan.substeps_per_block)
+    sim.stepper.advance(warm_blocks)
+    blocks = max(1, args.substeps // sim.plan.substeps_per_block)
+    wall = timed_blocks(sim, blocks)
+    substeps = blocks * sim.plan.substeps_per_block
+    sim.check_flags(during="benchmark")
+    counts = sim.state.neighbour_count.numpy()
+    emit({
+        "bench": "large", "device": device_name(args.device), "spheres": args.count, "graph": not args.no_graph,
+        "drum_width_m": cfg.drum.width, "dt": sim.plan.dt, "substeps": substeps, "wall_s": wall,
+        "build_wall_s": build_wall, "us_per_substep": 1e6 * wall / substeps,
+        "particle_substeps_per_s": substeps * args.count / wall,
+        "mean_listed_neighbours": float(counts.mean()), "contacts_per_sphere": 2.0 * sim.stepper.contact_count() / args.count,
+        "max_overlap_over_d": sim.stepper.take_max_overlap() / cfg.particles.diameter,
+    }, args.out)
+
+
+def agreement_run(device: str, seconds: float):
+    cfg = load_config("air_5rpm", {"run.duration": 1.0, "output.record_start": 0.0})
+    sim = Simulation(cfg, device=device)
+    sim.state.drum_drive.assign(np.array([cfg.drum.angular_velocity, 0.0], np.float32))
+    sim.stepper.advance(round(seconds / sim.plan.block_time))
+    return cfg, sim.state.position.numpy(), sim.state.velocity.numpy()
+
+
+def bench_agree(args):
+    """The unsettled fill falling into a turning drum for `seconds`: CPU reference vs this device."""
+    if args.make:
+        cfg, x, v = agreement_run("cpu", args.seconds)
+        np.savez(args.make, position=x, velocity=v, seconds=args.seconds)
+        print(f"reference written to {args.make}")
+        return
+    ref = np.load(args.check)
+    cfg, x, v = agreement_run(args.device, float(ref["seconds"]))
+    d = cfg.particles.diameter
+    dx = np.linalg.norm(x - ref["position"], axis=1)
+    dv = np.linalg.norm(v - ref["velocity"], axis=1)
+    emit({"bench": "agree", "device": device_name(args.device), "scene": "air_5rpm fill falling",
+          "seconds": float(ref["seconds"]), "max_position_diff_over_d": float(dx.max() / d),
+          "median_position_diff_over_d": float(np.median(dx) / d),
+          "max_velocity_diff_m_s": float(dv.max()), "rms_speed_m_s": float(np.sqrt(np.mean(np.sum(v**2, 1))))},
+         args.out)
+
+
+def main(argv=None):
+    wp.config.log_level = wp.LOG_ERROR  # no banner or per-module compile lines
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="what", required=True)
+    d = sub.add_parser("drum")
+    d.add_argument("--scene", default="air_5rpm")
+    d.add_argument("--warm", type=float, default=2.0, help="simulated s of rotation before timing")
+    d.add_argument("--measure", type=float, default=1.0, help="simulated s timed")
+    d.add_argument("--substeps-per-launch", type=int, default=100)
+    d.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=JSON",
+                   help="override a scene setting, e.g. --set neighbours.skin=0.00125")
+    g = sub.add_parser("large")
+    g.add_argument("--count", type=int, default=100_000)
+    g.add_argument("--substeps", type=int, default=2000)
+    g.add_argument("--warm-substeps", type=int, default=3000)
+    a = sub.add_parser("agree")
+    a.add_argument("--make", default=None)
+    a.add_argument("--check", default=None)
+    a.add_argument("--seconds", type=float, default=0.05)
+    for q in (d, g, a):
+        q.add_argument("--device", default="cuda:0" if wp.is_cuda_available() else "cpu")
+        q.add_argument("--no-graph", action="store_true")
+        q.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    wp.init()
+    {"drum": bench_drum, "large": bench_large, "agree": bench_agree}[args.what](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
