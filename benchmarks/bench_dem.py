@@ -100,7 +100,8 @@ def bench_large(args):
     sim = Simulation(cfg, device=args.device, use_graph=not args.no_graph)
     sim.settle()  # settle = false: only sets t = 0 and the drive
     build_wall = time.perf_counter() - t0
-    warm_blocks = max(1, args.warm_substeps // sim.plan.substeps_per_block)
+    # the lattice first falls onto the cylinder (its lowest row sits ~5 mm above it): ~0.04 s
+    warm_blocks = max(1, round(args.warm / sim.plan.block_time))
     sim.stepper.advance(warm_blocks)
     blocks = max(1, args.substeps // sim.plan.substeps_per_block)
     wall = timed_blocks(sim, blocks)
@@ -112,6 +113,7 @@ def bench_large(args):
         "drum_width_m": cfg.drum.width, "dt": sim.plan.dt, "substeps": substeps, "wall_s": wall,
         "build_wall_s": build_wall, "us_per_substep": 1e6 * wall / substeps,
         "particle_substeps_per_s": substeps * args.count / wall,
+        "warm_sim_s": warm_blocks * sim.plan.block_time,
         "mean_listed_neighbours": float(counts.mean()), "contacts_per_sphere": 2.0 * sim.stepper.contact_count() / args.count,
         "max_overlap_over_d": sim.stepper.take_max_overlap() / cfg.particles.diameter,
     }, args.out)
@@ -158,7 +160,7 @@ def main(argv=None):
     g = sub.add_parser("large")
     g.add_argument("--count", type=int, default=100_000)
     g.add_argument("--substeps", type=int, default=2000)
-    g.add_argument("--warm-substeps", type=int, default=3000)
+    g.add_argument("--warm", type=float, default=0.06, help="simulated s before timing (bed forms)")
     a = sub.add_parser("agree")
     a.add_argument("--make", default=None)
     a.add_argument("--check", default=None)
