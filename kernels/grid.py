@@ -1,0 +1,399 @@
+"""Staggered (MAC) grid: the convention, the operators, the momentum and projection kernels.
+
+Grid convention (written once, used by every fluid kernel)
+-----------------------------------------------------------
+The box is ``shape = (nx, ny, nz)`` cubic cells of edge ``h`` [m]; ``origin`` is its minimum
+corner [m]. Arrays are C-ordered, indexed ``[i, j, k]`` along x, y, z (k fastest in memory).
+
+=====================  ===========================  ===================================
+quantity               array shape                  position of entry ``[i, j, k]``
+=====================  ===========================  ===================================
+p, phi, rho, mu (ccc)  (nx, ny, nz)                 origin + h (i+1/2, j+1/2, k+1/2)
+u, x-face (fcc)        (nx+1, ny, nz)               origin + h (i,     j+1/2, k+1/2)
+v, y-face (cfc)        (nx, ny+1, nz)               origin + h (i+1/2, j,     k+1/2)
+w, z-face (ccf)        (nx, ny, nz+1)               origin + h (i+1/2, j+1/2, k    )
+(d, t) edge            (no array: computed)         face position of d, moved to t-face
+=====================  ===========================  ===================================
+
+Location codes follow Oceananigans: c = cell centre, f = face, one letter per axis, so ``fcc`` is
+an x-face. The operators below are generic in the axis: ``interp_face(a, n, axis, q)`` is
+``interp_x_fcc`` / ``interp_y_cfc`` / ``interp_z_ccf`` for axis 0 / 1 / 2, ``grad_face`` is
+``ddx_fcc`` / ``ddy_cfc`` / ``ddz_ccf``, ``interp_edge`` is the cell-to-edge mean (``ffc``, ``fcf``,
+``cff``), and ``div_ccc`` is the divergence of the face velocity. One generic momentum kernel,
+launched once per component, serves u, v and w, so each piece of physics is written once.
+
+Walls. All six box faces are walls. Normal velocity: the first and last face of each component
+along its own axis (``u[0]``, ``u[nx]``, ...) lie on the walls; they stay 0 and are never updated.
+Tangential velocity: no slip. A stencil that reaches one cell past a wall (index -1 or n along an
+axis transverse to the component) gets the ghost ``2 U_wall - u_inside``, so the linear
+interpolant equals the wall velocity on the wall. Only the end plates z = z0 and z = z0 + nz h
+move: rigid rotation about the z axis through x = y = 0 (the drum axis), U_wall = Omega e_z x r,
+with Omega = ``wall_omega[0]`` at z = z0 and ``wall_omega[1]`` at the top plate [rad/s], read
+from a device array so a captured graph sees spin-up. The x and y walls are at rest. Cell fields
+(rho, mu) are read with indices clamped into the box (zero-gradient extension at walls).
+
+Pressure. Homogeneous Neumann at every wall, consistent with the fixed normal velocity: the
+pressure solver's face coefficient ``beta = 1/rho_face`` is 0 on wall faces (see pressure.py).
+
+Momentum (eqs. 12, 16-19 of the source, conservative form). For the d-component on face q:
+    G_d = div(-rho u u_d + mu (grad u_d + d_d u)) + rho_face g_d          (flux form)
+    rho_face^{n+1} u~ = rho_face^n u^n + dt (G* - d_d p^n + f_extra),
+with G* = G^n (forward Euler) or 3/2 G^n - 1/2 G^{n-1} (AB2). The d-momentum control volume is
+centred on face q; its two d-sides are the cell centres q - e_d and q (normal stress and flux),
+and its t-sides (t != d) are (d, t) edges (shear stress and cross flux). Central differences
+throughout; rho and mu at edges are the mean of the four cells around the edge.
+"""
+
+from typing import Any
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+SCHEME_EULER = wp.constant(0)
+SCHEME_AB2 = wp.constant(1)
+
+Array3 = wp.array3d(dtype=wp.float32)
+
+
+@wp.struct
+class Grid:
+    """A uniform box of cubic cells (device side of ``warp_tumbler.fluid.FluidGrid``)."""
+
+    shape: wp.vec3i  # cells along x, y, z
+    spacing: wp.float32  # cell edge h [m]
+    origin: wp.vec3  # minimum corner [m]
+
+
+# --- index helpers -------------------------------------------------------------------------
+
+
+@wp.func
+def unit(axis: int) -> wp.vec3i:
+    """Unit index offset along ``axis``."""
+    if axis == 0:
+        return wp.vec3i(1, 0, 0)
+    if axis == 1:
+        return wp.vec3i(0, 1, 0)
+    return wp.vec3i(0, 0, 1)
+
+
+@wp.func
+def cell_clamped(a: Array3, n: wp.vec3i, c: wp.vec3i) -> float:
+    """Cell field at ``c`` with the index clamped into the box (zero-gradient extension at walls)."""
+    return a[wp.clamp(c[0], 0, n[0] - 1), wp.clamp(c[1], 0, n[1] - 1), wp.clamp(c[2], 0, n[2] - 1)]
+
+
+@wp.func
+def is_wall_face(n: wp.vec3i, axis: int, q: wp.vec3i) -> bool:
+    """True for the faces of component ``axis`` that lie on a wall (fixed zero normal velocity)."""
+    return q[axis] == 0 or q[axis] == n[axis]
+
+
+@wp.func
+def face_position(grid: Grid, axis: int, q: wp.vec3i) -> wp.vec3:
+    """Position [m] of face ``q`` of component ``axis``."""
+    e = unit(axis)
+    return grid.origin + grid.spacing * wp.vec3(
+        float(q[0]) + 0.5 * float(1 - e[0]), float(q[1]) + 0.5 * float(1 - e[1]), float(q[2]) + 0.5 * float(1 - e[2])
+    )
+
+
+# --- location-named operators --------------------------------------------------------------
+
+
+@wp.func
+def face_value(u: Array3, v: Array3, w: Array3, axis: int, q: wp.vec3i) -> float:
+    """Velocity component ``axis`` on its own face ``q`` (index must be inside the array)."""
+    if axis == 0:
+        return u[q[0], q[1], q[2]]
+    if axis == 1:
+        return v[q[0], q[1], q[2]]
+    return w[q[0], q[1], q[2]]
+
+
+@wp.func
+def interp_face(a: Array3, n: wp.vec3i, axis: int, q: wp.vec3i) -> float:
+    """Cell field averaged onto face ``q`` of ``axis`` (interp_x_fcc, interp_y_cfc, interp_z_ccf)."""
+    return 0.5 * (cell_clamped(a, n, q - unit(axis)) + cell_clamped(a, n, q))
+
+
+@wp.func
+def interp_edge(a: Array3, n: wp.vec3i, d: int, t: int, qe: wp.vec3i) -> float:
+    """Cell field averaged onto the (d, t) edge ``qe`` (face index along d and t): mean of four cells."""
+    ed = unit(d)
+    et = unit(t)
+    return 0.25 * (
+        cell_clamped(a, n, qe - ed - et) + cell_clamped(a, n, qe - ed) + cell_clamped(a, n, qe - et) + cell_clamped(a, n, qe)
+    )
+
+
+@wp.func
+def grad_face(p: wp.array3d(dtype=Any), axis: int, q: wp.vec3i, h: float) -> float:
+    """Gradient of a cell field (float32 p or float64 phi) on interior face ``q`` of ``axis``
+    (ddx_fcc, ddy_cfc, ddz_ccf) [unit/m]; the difference is taken in the field's precision."""
+    c = q - unit(axis)
+    return float(p[q[0], q[1], q[2]] - p[c[0], c[1], c[2]]) / h
+
+
+@wp.func
+def div_ccc(u: Array3, v: Array3, w: Array3, i: int, j: int, k: int, h: float) -> float:
+    """Divergence of the face velocity at cell (i, j, k) [1/s]."""
+    return ((u[i + 1, j, k] - u[i, j, k]) + (v[i, j + 1, k] - v[i, j, k]) + (w[i, j, k + 1] - w[i, j, k])) / h
+
+
+# --- walls ---------------------------------------------------------------------------------
+
+
+@wp.func
+def wall_tangential_velocity(grid: Grid, wall_omega: wp.array(dtype=wp.float32), axis: int, wall_axis: int, side: int, q: wp.vec3i) -> float:
+    """Component ``axis`` of the wall velocity at the foot of face ``q`` on the wall normal to ``wall_axis``.
+
+    Only the end plates (normal z) move: rigid rotation Omega e_z x r about the drum axis x = y = 0.
+    """
+    if wall_axis != 2:
+        return 0.0
+    omega = wall_omega[side]
+    x = face_position(grid, axis, q)
+    if axis == 0:
+        return -omega * x[1]
+    if axis == 1:
+        return omega * x[0]
+    return 0.0
+
+
+@wp.func
+def velocity_with_wall(u: Array3, v: Array3, w: Array3, grid: Grid, wall_omega: wp.array(dtype=wp.float32), axis: int, q: wp.vec3i) -> float:
+    """Velocity component ``axis`` at face index ``q``, which may lie one cell past a wall along a
+    transverse axis: then the no-slip ghost 2 U_wall - u_inside is returned."""
+    n = grid.shape
+    for t in range(3):
+        if t != axis:
+            side = -1
+            if q[t] < 0:
+                side = 0
+            if q[t] >= n[t]:
+                side = 1
+            if side >= 0:
+                inside = q
+                inside[t] = wp.clamp(q[t], 0, n[t] - 1)
+                wall = wall_tangential_velocity(grid, wall_omega, axis, t, side, inside)
+                return 2.0 * wall - face_value(u, v, w, axis, inside)
+    return face_value(u, v, w, axis, q)
+
+
+# --- momentum fluxes -----------------------------------------------------------------------
+
+
+@wp.func
+def cell_momentum_flux(u: Array3, v: Array3, w: Array3, rho: Array3, mu: Array3, h: float, d: int, c: wp.vec3i) -> float:
+    """d-momentum flux through the d-side of a d-face control volume, at cell centre ``c``:
+    normal viscous stress 2 mu d_d u_d minus advective flux rho u_d u_d [Pa]."""
+    u_lo = face_value(u, v, w, d, c)
+    u_hi = face_value(u, v, w, d, c + unit(d))
+    u_c = 0.5 * (u_lo + u_hi)
+    return 2.0 * mu[c[0], c[1], c[2]] * (u_hi - u_lo) / h - rho[c[0], c[1], c[2]] * u_c * u_c
+
+
+@wp.func
+def edge_momentum_flux(
+    u: Array3, v: Array3, w: Array3, rho: Array3, mu: Array3, grid: Grid, wall_omega: wp.array(dtype=wp.float32), d: int, t: int, qe: wp.vec3i
+) -> float:
+    """d-momentum flux through the t-side of a d-face control volume, at the (d, t) edge ``qe``
+    (d-face index of the momentum face, t-face index of the edge): shear stress
+    mu (d_t u_d + d_d u_t) minus cross advective flux rho u_t u_d [Pa]."""
+    n = grid.shape
+    h = grid.spacing
+    ed = unit(d)
+    ud_lo = velocity_with_wall(u, v, w, grid, wall_omega, d, qe - unit(t))
+    ud_hi = velocity_with_wall(u, v, w, grid, wall_omega, d, qe)
+    ut_lo = face_value(u, v, w, t, qe - ed)
+    ut_hi = face_value(u, v, w, t, qe)
+    stress = interp_edge(mu, n, d, t, qe) * ((ud_hi - ud_lo) + (ut_hi - ut_lo)) / h
+    advective = interp_edge(rho, n, d, t, qe) * (0.5 * (ud_lo + ud_hi)) * (0.5 * (ut_lo + ut_hi))
+    return stress - advective
+
+
+@wp.func
+def momentum_tendency(
+    u: Array3, v: Array3, w: Array3, rho: Array3, mu: Array3, grid: Grid, wall_omega: wp.array(dtype=wp.float32), gravity: wp.vec3, d: int, q: wp.vec3i
+) -> float:
+    """G_d on interior face ``q``: -div(rho u u_d) + div(mu (grad u_d + d_d u)) + rho g_d [N/m^3]."""
+    h = grid.spacing
+    flux = cell_momentum_flux(u, v, w, rho, mu, h, d, q) - cell_momentum_flux(u, v, w, rho, mu, h, d, q - unit(d))
+    for s in range(1, 3):
+        t = (d + s) % 3
+        flux += edge_momentum_flux(u, v, w, rho, mu, grid, wall_omega, d, t, q + unit(t)) - edge_momentum_flux(
+            u, v, w, rho, mu, grid, wall_omega, d, t, q
+        )
+    return flux / h + interp_face(rho, grid.shape, d, q) * gravity[d]
+
+
+# --- kernels -------------------------------------------------------------------------------
+
+
+@wp.kernel
+def advance_momentum(
+    axis: int,
+    grid: Grid,
+    dt: float,
+    gravity: wp.vec3,
+    scheme: int,
+    u: Array3,
+    v: Array3,
+    w: Array3,
+    rho: Array3,
+    mu: Array3,
+    pressure: Array3,
+    rho_next: Array3,
+    wall_omega: wp.array(dtype=wp.float32),
+    force: Array3,
+    has_force: int,
+    tendency_prev: Array3,
+    has_tendency_prev: wp.array(dtype=wp.int32),
+    # outputs
+    velocity_out: Array3,
+    tendency_out: Array3,
+):
+    """Provisional velocity u~ of component ``axis`` (launched over its face array):
+    rho^{n+1} u~ = rho^n u^n + dt (G* - grad p^n + force); ``force`` [N/m^3] is read if ``has_force``."""
+    i, j, k = wp.tid()
+    q = wp.vec3i(i, j, k)
+    n = grid.shape
+    if is_wall_face(n, axis, q):
+        velocity_out[i, j, k] = 0.0
+        return
+    g = momentum_tendency(u, v, w, rho, mu, grid, wall_omega, gravity, axis, q)
+    explicit = g
+    if scheme == SCHEME_AB2:
+        tendency_out[i, j, k] = g
+        if has_tendency_prev[0] != 0:
+            explicit = 1.5 * g - 0.5 * tendency_prev[i, j, k]
+    explicit -= grad_face(pressure, axis, q, grid.spacing)
+    if has_force != 0:
+        explicit += force[i, j, k]
+    momentum = interp_face(rho, n, axis, q) * face_value(u, v, w, axis, q) + dt * explicit
+    velocity_out[i, j, k] = momentum / interp_face(rho_next, n, axis, q)
+
+
+@wp.kernel
+def projection_rhs(u: Array3, v: Array3, w: Array3, h: float, dt: float, rhs: Array3):
+    """Right-hand side of the scaled pressure equation A phi = b: b = -h^2 div(u~) / dt [m^2/s^2]."""
+    i, j, k = wp.tid()
+    rhs[i, j, k] = -h * h * div_ccc(u, v, w, i, j, k, h) / dt
+
+
+@wp.kernel
+def correct_velocity(axis: int, n: wp.vec3i, h: float, dt: float, phi: wp.array3d(dtype=wp.float64), beta: Array3, velocity: Array3):
+    """u = u~ - dt beta grad(phi) on the interior faces of component ``axis`` (beta = 1/rho_face^{n+1})."""
+    i, j, k = wp.tid()
+    q = wp.vec3i(i, j, k)
+    if is_wall_face(n, axis, q):
+        return
+    velocity[i, j, k] = velocity[i, j, k] - dt * beta[i, j, k] * grad_face(phi, axis, q, h)
+
+
+@wp.kernel
+def divergence(u: Array3, v: Array3, w: Array3, h: float, div: Array3):
+    """Divergence of the face velocity per cell [1/s] (diagnostics and tests)."""
+    i, j, k = wp.tid()
+    div[i, j, k] = div_ccc(u, v, w, i, j, k, h)
+
+
+# --- stability limits ----------------------------------------------------------------------
+
+# slots of the float32 reduction buffer filled by stability_extrema
+EXT_SPEED_SUM = wp.constant(0)  # max over cells of |u| + |v| + |w| (face maxima) [m/s]
+EXT_SPEED_SQ = wp.constant(1)  # max over cells of u^2 + v^2 + w^2 (face maxima) [m^2/s^2]
+EXT_RHO_MIN = wp.constant(2)  # [kg/m^3]
+EXT_MU_MAX = wp.constant(3)  # [Pa s]
+EXT_NU_MIN = wp.constant(4)  # min over cells of mu/rho [m^2/s]
+EXTREMA_COUNT = 5
+
+# slots of the float32 limits record written by stability_limits
+LIM_DT_CFL = wp.constant(0)  # C h / max(|u|+|v|+|w|) [s]
+LIM_DT_VISCOUS = wp.constant(1)  # rho_min h^2 / (6 mu_max) [s]
+LIM_DT_ADVECTION = wp.constant(2)  # 2 nu_min / max|u|^2 [s]
+LIM_WORST_RATIO = wp.constant(3)  # largest dt / limit seen since the record was reset (sticky)
+LIM_VIOLATIONS = wp.constant(4)  # number of checks that found dt above a limit (sticky)
+LIMITS_COUNT = 5
+
+BIG = wp.constant(3.0e38)
+
+
+@wp.kernel
+def stability_extrema(n: wp.vec3i, u: Array3, v: Array3, w: Array3, rho: Array3, mu: Array3, extrema: wp.array(dtype=wp.float32)):
+    """Block-reduced speed, density and viscosity extrema over all cells (launched tiled)."""
+    block, lane = wp.tid()
+    index = block * wp.block_dim() + lane
+    speed_sum = float(0.0)
+    speed_sq = float(0.0)
+    rho_min = BIG
+    mu_max = float(0.0)
+    nu_min = BIG
+    if index < n[0] * n[1] * n[2]:
+        i = index // (n[1] * n[2])
+        j = (index // n[2]) % n[1]
+        k = index % n[2]
+        su = wp.max(wp.abs(u[i, j, k]), wp.abs(u[i + 1, j, k]))
+        sv = wp.max(wp.abs(v[i, j, k]), wp.abs(v[i, j + 1, k]))
+        sw = wp.max(wp.abs(w[i, j, k]), wp.abs(w[i, j, k + 1]))
+        speed_sum = su + sv + sw
+        speed_sq = su * su + sv * sv + sw * sw
+        rho_min = rho[i, j, k]
+        mu_max = mu[i, j, k]
+        nu_min = mu[i, j, k] / rho[i, j, k]
+    speed_sum = wp.tile_max(wp.tile(speed_sum))[0]
+    speed_sq = wp.tile_max(wp.tile(speed_sq))[0]
+    rho_min = wp.tile_min(wp.tile(rho_min))[0]
+    mu_max = wp.tile_max(wp.tile(mu_max))[0]
+    nu_min = wp.tile_min(wp.tile(nu_min))[0]
+    if lane == 0:
+        wp.atomic_max(extrema, EXT_SPEED_SUM, speed_sum)
+        wp.atomic_max(extrema, EXT_SPEED_SQ, speed_sq)
+        wp.atomic_min(extrema, EXT_RHO_MIN, rho_min)
+        wp.atomic_max(extrema, EXT_MU_MAX, mu_max)
+        wp.atomic_min(extrema, EXT_NU_MIN, nu_min)
+
+
+@wp.func
+def reset_extrema(extrema: wp.array(dtype=wp.float32)):
+    extrema[EXT_SPEED_SUM] = 0.0
+    extrema[EXT_SPEED_SQ] = 0.0
+    extrema[EXT_RHO_MIN] = BIG
+    extrema[EXT_MU_MAX] = 0.0
+    extrema[EXT_NU_MIN] = BIG
+
+
+@wp.kernel
+def stability_limits(h: float, dt: float, cfl: float, extrema: wp.array(dtype=wp.float32), limits: wp.array(dtype=wp.float32)):
+    """One thread: the three explicit limits from the extrema, the sticky worst dt/limit and the
+    violation count; then resets the extrema for the next check."""
+    dt_cfl = BIG
+    if extrema[EXT_SPEED_SUM] > 0.0:
+        dt_cfl = cfl * h / extrema[EXT_SPEED_SUM]
+    dt_viscous = BIG
+    if extrema[EXT_MU_MAX] > 0.0:
+        dt_viscous = extrema[EXT_RHO_MIN] * h * h / (6.0 * extrema[EXT_MU_MAX])
+    dt_advection = BIG
+    if extrema[EXT_SPEED_SQ] > 0.0:
+        dt_advection = 2.0 * extrema[EXT_NU_MIN] / extrema[EXT_SPEED_SQ]
+    limits[LIM_DT_CFL] = dt_cfl
+    limits[LIM_DT_VISCOUS] = dt_viscous
+    limits[LIM_DT_ADVECTION] = dt_advection
+    ratio = dt / wp.min(dt_cfl, wp.min(dt_viscous, dt_advection))
+    limits[LIM_WORST_RATIO] = wp.max(limits[LIM_WORST_RATIO], ratio)
+    if ratio > 1.0:
+        limits[LIM_VIOLATIONS] = limits[LIM_VIOLATIONS] + 1.0
+    reset_extrema(extrema)
+
+
+@wp.kernel
+def init_extrema(extrema: wp.array(dtype=wp.float32)):
+    reset_extrema(extrema)
+
+
+@wp.kernel
+def mark_tendency(has_tendency: wp.array(dtype=wp.int32)):
+    """One thread: the state now holds an explicit tendency (AB2 needs it from the second step)."""
+    has_tendency[0] = 1

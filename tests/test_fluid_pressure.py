@@ -1,0 +1,229 @@
+"""Pressure equation and projection: div(beta grad phi) with beta = 1/rho_face, Jacobi-PCG and MG-PCG.
+
+Every test runs on the CPU device on grids of 16^3 to 64^3; the float64 references live in
+fluid_helpers.py.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from fluid_helpers import apply_pressure_operator, divergence, solve_pressure_reference
+from warp_tumbler.fluid import FluidGrid, FluidModel, FluidSolver, PressureOptions, PressureSolver
+
+METHODS = ("jacobi", "multigrid")
+OIL = 919.0  # sunflower oil [kg/m^3]
+
+
+def lattice_density(shape, ratio=2.49 / 0.919, radius=5.0, pitch=11):
+    """Oil with dense spheres (radius 5 cells, the seed's d/h ~ 10) on a lattice in the lower half."""
+    xs = np.meshgrid(*[np.arange(n) + 0.5 for n in shape], indexing="ij")
+    rho = np.full(shape, OIL)
+    for cx in np.arange(radius + 1, shape[0] - radius, pitch):
+        for cy in np.arange(radius + 1, shape[1] // 2, pitch):
+            for cz in np.arange(radius + 1, shape[2] - radius, pitch):
+                rho[(xs[0] - cx) ** 2 + (xs[1] - cy) ** 2 + (xs[2] - cz) ** 2 < radius**2] = OIL * ratio
+    return rho
+
+
+def solve(grid, rho, rhs, *, method, tolerance=1e-6, warm_start=False, initial=None, device="cpu"):
+    solver = PressureSolver(grid, options=PressureOptions(method=method, tolerance=tolerance, warm_start=warm_start), device=device)
+    solver.set_density(wp.array(rho.astype(np.float32), device=device))
+    solver.rhs.assign(rhs.astype(np.float32))
+    x = wp.array(np.zeros(grid.shape) if initial is None else initial, dtype=wp.float64, device=device)
+    solver.solve(solution_in=x, solution_out=x)
+    return x.numpy(), solver.stats()
+
+
+# --- manufactured solution across a density jump ----------------------------------------------
+
+
+def jump_solution(shape, ratio):
+    """phi = a(x) cos(pi y) cos(pi z) on the unit box, density rho1 = OIL for x < 1/2 and ratio * OIL
+    beyond, the jump on a cell face. a' = sin(pi x) / beta(x) keeps both phi and the flux beta d_x phi
+    continuous at the jump and zero on the walls, so phi solves div(beta grad phi) = f with
+    f = (pi cos(pi x) - 2 pi^2 beta a) cos(pi y) cos(pi z) exactly. Returns (rho, b = -h^2 f, phi)."""
+    n = shape[0]
+    h = 1.0 / n
+    x, y, z = np.meshgrid(*[(np.arange(m) + 0.5) * h for m in shape], indexing="ij")
+    beta1, beta2 = 1.0 / OIL, 1.0 / (OIL * ratio)
+    left = x < 0.5
+    beta = np.where(left, beta1, beta2)
+    a = np.where(left, (1.0 - np.cos(np.pi * x)) / (np.pi * beta1), 1.0 / (np.pi * beta1) - np.cos(np.pi * x) / (np.pi * beta2))
+    phi = a * np.cos(np.pi * y) * np.cos(np.pi * z)
+    f = (np.pi * np.cos(np.pi * x) - 2.0 * np.pi**2 * beta * a) * np.cos(np.pi * y) * np.cos(np.pi * z)
+    return 1.0 / beta, -h * h * f, phi - phi.mean()
+
+
+@pytest.mark.parametrize("ratio, method", [(2.7, "multigrid"), (1000.0, "jacobi")])
+def test_poisson_second_order_across_density_jump(ratio, method):
+    """Variable-coefficient Poisson, jump of 2.7 (oil/glass) and 1000 aligned with a cell face.
+
+    Face density = mean of the two cells makes beta_face the harmonic mean of the two betas, which
+    is the flux-continuous discretisation: the max error then falls as h^2 (an arithmetic mean of
+    beta would leave an O(1) flux error at the jump and first order). Rate >= 1.9 from 16^3 to
+    32^3: measured 2.00 for both ratios (and 2.00 again to 64^3). The solve's 1e-6 is far below the
+    ~1e-3 discretisation error. (Ratio 1000 uses Jacobi-PCG: trilinear prolongation across a sharp
+    1000-fold jump makes the geometric MG preconditioner weak there, 70-170 iterations; see
+    docs/BENCHMARKS-fluid.md. The oil ratio uses MG-PCG.)
+    """
+    errors = []
+    for n in (16, 32):
+        shape = (n, n, n)
+        rho, b, phi_exact = jump_solution(shape, ratio)
+        phi, stats = solve(FluidGrid(shape=shape, spacing=1.0 / n), rho, b, method=method)
+        assert stats.unconverged_solves == 0 and stats.relative_residual <= 1e-6
+        errors.append(np.abs(phi - phi_exact).max() / np.abs(phi_exact).max())
+    rate = math.log2(errors[0] / errors[1])
+    assert rate >= 1.9, (errors, rate)
+
+
+# --- projection -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_projection_leaves_divergence_below_tolerance(method):
+    """After projection, div(u) per cell is below the tolerance times the divergence of u~.
+
+    Exact identity of the scheme: h^2 div(u)_c = -dt r_c with r = b - A phi, b = -h^2 div(u~)/dt,
+    so |div u|_max <= |div u|_2 = |r|_2 h^2/dt <= tol |div u~|_2 once CG stops. Checked on the true
+    divergence of the float32 velocity, in float64 (so round-off of u and the recursive/true residual
+    gap are inside the bound), for a random u~ over a sphere lattice of density ratio 2.7.
+    """
+    grid = FluidGrid(shape=(24, 20, 16), spacing=1.25e-3)
+    tolerance = 1e-6
+    solver = FluidSolver(FluidModel(grid=grid, pressure=PressureOptions(method=method, tolerance=tolerance)), device="cpu")
+    rho = lattice_density(grid.shape)
+    before = solver.state(density=rho, viscosity=0.064)
+    after = solver.state(density=rho, viscosity=0.064)
+    rng = np.random.default_rng(3)
+    provisional = []
+    for axis in range(3):
+        field = rng.standard_normal(grid.face_shape(axis)).astype(np.float32) * 0.05
+        wall = [slice(None)] * 3
+        for end in (0, -1):
+            wall[axis] = end
+            field[tuple(wall)] = 0.0
+        provisional.append(field)
+    after.velocity.assign(provisional)
+    solver.project(state_in=before, state_out=after, dt=1e-3)
+    div_before = divergence(*provisional, grid.spacing)
+    div_after = divergence(*after.velocity.numpy(), grid.spacing)
+    stats = solver.pressure.stats()
+    assert stats.relative_residual <= tolerance
+    assert np.abs(div_after).max() <= tolerance * np.linalg.norm(div_before)
+    # the correction did not touch the walls' normal velocity
+    for axis, component in enumerate(after.velocity.numpy()):
+        assert np.all(np.take(component, [0, -1], axis=axis) == 0.0)
+
+
+@pytest.mark.parametrize("shape", [(16, 16, 16), (20, 13, 9)])
+def test_multigrid_preconditioner_is_symmetric_positive(shape):
+    """CG needs M symmetric positive definite on the range of A. The V-cycle is built so (R = P^T/8,
+    post-smoothing the reverse of pre-smoothing, projected coarsest solve); check <M a, c> = <a, M c>
+    to 1e-5 (float32 V-cycle: ~10 rounding steps of 6e-8 on O(1) sums) and <M a, a> > 0 for random
+    mean-zero a, c, with odd sizes (phantom cells) and a density ratio of 2.7."""
+    grid = FluidGrid(shape=shape, spacing=1e-3)
+    solver = PressureSolver(grid, options=PressureOptions(method="multigrid"), device="cpu")
+    solver.set_density(wp.array(lattice_density(shape, radius=3.0, pitch=7).astype(np.float32)))
+    rng = np.random.default_rng(7)
+
+    def apply(v):
+        out = wp.zeros(shape, dtype=wp.float32)
+        solver.apply_preconditioner(residual=wp.array(v.astype(np.float32)), result=out)
+        return out.numpy().astype(np.float64)
+
+    a, c = (v - v.mean() for v in (rng.standard_normal(shape), rng.standard_normal(shape)))
+    ma, mc = apply(a), apply(c)
+    assert abs(np.sum(ma * c) - np.sum(a * mc)) <= 1e-5 * np.linalg.norm(ma) * np.linalg.norm(c)
+    assert np.sum(ma * a) > 0.0
+
+
+def test_multigrid_and_jacobi_agree():
+    """Both preconditioners solve the same A phi = b. With |r| <= tol |b| for each,
+    |phi_mg - phi_j|_2 <= (|r_mg| + |r_j|) / lambda_min <= 2 tol |b| / lambda_min, and
+    lambda_min >= beta_min 4 sin^2(pi / 2N) (A >= beta_min times the unit Neumann Laplacian, N the
+    longest side). A rigorous bound; also both must match the float64 reference to the same bound."""
+    shape = (32, 32, 32)
+    grid = FluidGrid(shape=shape, spacing=1e-3)
+    rho = lattice_density(shape)
+    x = grid.cell_centres()
+    b = np.cos(np.pi * x[0] / grid.extent[0]) * np.sin(2 * np.pi * x[1] / grid.extent[1]) + 0.3 * np.random.default_rng(1).standard_normal(shape)
+    b -= b.mean()
+    tolerance = 1e-6
+    phi_mg, stats_mg = solve(grid, rho, b, method="multigrid", tolerance=tolerance)
+    phi_j, stats_j = solve(grid, rho, b, method="jacobi", tolerance=tolerance)
+    lambda_min = (1.0 / rho.max()) * 4.0 * math.sin(math.pi / (2 * max(shape))) ** 2
+    bound = 2.0 * tolerance * np.linalg.norm(b) / lambda_min
+    assert np.linalg.norm(phi_mg - phi_j) <= bound
+    reference = solve_pressure_reference(b, rho)
+    for phi in (phi_mg, phi_j):
+        assert np.linalg.norm(phi - reference) <= bound
+    # the true residual of the returned float64 phi, not just the recurrence, meets the tolerance
+    # (10% allowance: r, p, q are float32, so the recursive and true residuals drift apart by ~eps per step)
+    for phi in (phi_mg, phi_j):
+        assert np.linalg.norm(b - apply_pressure_operator(phi, rho)) <= 1.1 * tolerance * np.linalg.norm(b)
+    assert stats_mg.iterations < stats_j.iterations / 10
+
+
+def test_multigrid_iterations_flat_with_grid_size():
+    """Geometric MG as preconditioner: the iteration count to 1e-6 must barely grow from 32^3 to
+    64^3 (Jacobi-PCG roughly doubles, as its count grows like N). Allowed: +2 iterations."""
+    counts = []
+    for n in (32, 64):
+        shape = (n, n, n)
+        grid = FluidGrid(shape=shape, spacing=1e-3)
+        x = grid.cell_centres()
+        b = np.cos(np.pi * x[0] / grid.extent[0]) * np.cos(np.pi * x[1] / grid.extent[1])
+        _, stats = solve(grid, lattice_density(shape), b, method="multigrid")
+        counts.append(stats.iterations)
+    assert counts[1] <= counts[0] + 2, counts
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_warm_start(method):
+    """Warm start from the last solution: for a right-hand side 1% away from the last one the
+    energy-optimal multiple of the old phi starts at |r0|/|b| ~ 1e-2, so it needs clearly fewer
+    iterations than a cold start; from a useless guess (noise) the scaling s = x0.b / x0.A x0 keeps
+    the start no worse than cold (here s -> ~0 and the count matches the cold one within 1)."""
+    shape = (24, 24, 24)
+    grid = FluidGrid(shape=shape, spacing=1e-3)
+    rho = lattice_density(shape)
+    x = grid.cell_centres()
+    b1 = np.cos(np.pi * x[0] / grid.extent[0]) * np.cos(np.pi * x[1] / grid.extent[1])
+    b2 = b1 * 1.01 + 0.01 * np.sin(np.pi * x[2] / grid.extent[2])
+    phi1, _ = solve(grid, rho, b1, method=method)
+    _, cold = solve(grid, rho, b2, method=method)
+    _, warm = solve(grid, rho, b2, method=method, warm_start=True, initial=phi1)
+    assert warm.initial_relative_residual < 0.05
+    assert warm.iterations < cold.iterations
+    noise = np.random.default_rng(2).standard_normal(shape)
+    _, bad = solve(grid, rho, b2, method=method, warm_start=True, initial=noise)
+    assert bad.iterations <= cold.iterations + 1
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_captured_solve_matches_eager(method):
+    """The whole solve, convergence loop included (wp.capture_while with the test on the device),
+    is graph-captured (CPU capture here; the same code captures a CUDA graph) and replays to the
+    same iterations and the same bits as the eager run (CPU kernels are deterministic)."""
+    shape = (16, 16, 16)
+    grid = FluidGrid(shape=shape, spacing=1e-3)
+    rho = lattice_density(shape, radius=3.0, pitch=7)
+    b = np.random.default_rng(5).standard_normal(shape)
+    eager, eager_stats = solve(grid, rho, b, method=method)
+
+    solver = PressureSolver(grid, options=PressureOptions(method=method, warm_start=False), device="cpu")
+    rhs_host = wp.array(b.astype(np.float32))
+    solver.set_density(wp.array(rho.astype(np.float32)))
+    x = wp.zeros(shape, dtype=wp.float64)
+    with wp.ScopedCapture("cpu") as capture:
+        wp.copy(solver.rhs, rhs_host)
+        solver.solve(solution_in=x, solution_out=x)
+    x.zero_()
+    wp.capture_launch(capture.graph)
+    stats = solver.stats()
+    assert stats.iterations == eager_stats.iterations
+    np.testing.assert_array_equal(x.numpy(), eager)

@@ -1,0 +1,626 @@
+"""Liquid solver: variable-density incompressible flow on a staggered grid (DESIGN.md section 3).
+
+The grid convention (where u, v, w, p live; walls) is written once in ``kernels/grid.py``.
+
+Pieces, in the order a coupled stepper uses them for one fluid step n -> n+1:
+
+    solver.check_stability(state=state, dt=dt)       # (c) CFL / viscous / central-advection limits of u^n
+    # the coupler writes rho^{n+1}, mu^{n+1} into state_next.density / .viscosity
+    solver.advance_momentum(state_in=state, state_out=state_next, dt=dt, force=forcing)   # (a) u~
+    solver.project(state_in=state, state_out=state_next, dt=dt)                            # (b) u^{n+1}, p^{n+1}
+    state, state_next = state_next, state
+
+``FluidModel`` is static (grid, gravity, scheme, solver options); ``FluidState`` is what a step
+advances; ``FluidSolver`` owns the work arrays and the small device arrays a captured graph reads
+(end-plate angular velocity, solver counters, stability record). Nothing in a step synchronises
+with the host, so a whole step, pressure solve included, can be captured with wp.ScopedCapture
+(the CG loop runs under wp.capture_while with its convergence test on the device).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from warp_tumbler.kernels import grid as gk
+from warp_tumbler.kernels import multigrid as mgk
+from warp_tumbler.kernels import pressure as pk
+
+__all__ = [
+    "FluidGrid",
+    "FaceField",
+    "PressureOptions",
+    "FluidModel",
+    "FluidState",
+    "PressureSolver",
+    "PressureSolveStats",
+    "StabilityReport",
+    "FluidStabilityError",
+    "FluidSolver",
+]
+
+TIME_SCHEMES = ("euler", "ab2")
+PRESSURE_METHODS = ("multigrid", "jacobi")
+
+_CUDA_BLOCK = 256  # threads per block of the tiled (reducing) kernels on CUDA; the CPU runs 1
+
+
+# --- grid ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class FluidGrid:
+    """A box of ``shape`` cubic cells of edge ``spacing``; all six faces are walls."""
+
+    shape: tuple[int, int, int]
+    """Cells along x, y, z."""
+    spacing: float
+    """Cell edge h [m]."""
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Minimum corner of the box [m]. The end plates are the planes z = origin[2] and z = origin[2] + nz h."""
+
+    def __post_init__(self):
+        if len(self.shape) != 3 or any(int(n) != n or n < 1 for n in self.shape):
+            raise ValueError(f"FluidGrid.shape must be three positive integers, got {self.shape}")
+        if not self.spacing > 0.0:
+            raise ValueError(f"FluidGrid.spacing must be > 0 m, got {self.spacing}")
+        if len(self.origin) != 3:
+            raise ValueError(f"FluidGrid.origin must have three coordinates, got {self.origin}")
+        object.__setattr__(self, "shape", tuple(int(n) for n in self.shape))
+        object.__setattr__(self, "origin", tuple(float(x) for x in self.origin))
+
+    @classmethod
+    def for_drum(cls, *, diameter: float, width: float, cells_across_width: int, margin_cells: int = 3) -> FluidGrid:
+        """The drum's bounding box: h = width / cells_across_width, so both end plates (z = 0 and
+        z = width) lie on grid planes; x and y span the diameter plus ``margin_cells`` on each side,
+        centred on the drum axis x = y = 0. diameter, width [m]."""
+        h = width / cells_across_width
+        n_xy = math.ceil(diameter / h - 1e-9) + 2 * margin_cells
+        return cls(shape=(n_xy, n_xy, cells_across_width), spacing=h, origin=(-0.5 * n_xy * h, -0.5 * n_xy * h, 0.0))
+
+    @property
+    def cell_count(self) -> int:
+        return self.shape[0] * self.shape[1] * self.shape[2]
+
+    @property
+    def extent(self) -> tuple[float, float, float]:
+        """Box edge lengths [m]."""
+        return tuple(n * self.spacing for n in self.shape)
+
+    def face_shape(self, axis: int) -> tuple[int, int, int]:
+        """Array shape of the velocity component ``axis`` (one more face than cells along ``axis``)."""
+        return tuple(n + (1 if a == axis else 0) for a, n in enumerate(self.shape))
+
+    def cell_centres(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x, y, z of every cell centre [m], each of shape ``shape`` (float64, host; for set-up and tests)."""
+        axes = [self.origin[a] + self.spacing * (np.arange(n) + 0.5) for a, n in enumerate(self.shape)]
+        return tuple(np.meshgrid(*axes, indexing="ij"))
+
+    def face_centres(self, axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x, y, z of every face of component ``axis`` [m], each of shape ``face_shape(axis)`` (host)."""
+        axes = []
+        for a, n in enumerate(self.shape):
+            if a == axis:
+                axes.append(self.origin[a] + self.spacing * np.arange(n + 1))
+            else:
+                axes.append(self.origin[a] + self.spacing * (np.arange(n) + 0.5))
+        return tuple(np.meshgrid(*axes, indexing="ij"))
+
+    def device_struct(self) -> gk.Grid:
+        g = gk.Grid()
+        g.shape = wp.vec3i(*self.shape)
+        g.spacing = float(self.spacing)
+        g.origin = wp.vec3(*self.origin)
+        return g
+
+
+@dataclass(kw_only=True)
+class FaceField:
+    """A field on the three face families of the MAC grid (float32, one array per component)."""
+
+    x: wp.array
+    """On x-faces, shape (nx+1, ny, nz)."""
+    y: wp.array
+    """On y-faces, shape (nx, ny+1, nz)."""
+    z: wp.array
+    """On z-faces, shape (nx, ny, nz+1)."""
+
+    @classmethod
+    def zeros(cls, grid: FluidGrid, *, device=None) -> FaceField:
+        return cls(**{name: wp.zeros(grid.face_shape(a), dtype=wp.float32, device=device) for a, name in enumerate("xyz")})
+
+    @property
+    def components(self) -> tuple[wp.array, wp.array, wp.array]:
+        return (self.x, self.y, self.z)
+
+    def assign(self, other: FaceField | tuple) -> None:
+        """Copy from another FaceField or from three host arrays (x, y, z components)."""
+        sources = other.components if isinstance(other, FaceField) else other
+        for dst, src in zip(self.components, sources):
+            dst.assign(src)
+
+    def numpy(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return tuple(c.numpy() for c in self.components)
+
+
+# --- model and state -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class PressureOptions:
+    """How the pressure equation is solved."""
+
+    method: str = "multigrid"
+    """"multigrid": CG preconditioned by one geometric-multigrid V-cycle; "jacobi": Jacobi-preconditioned CG."""
+    tolerance: float = 1.0e-6
+    """Stop when |r|_2 <= tolerance |b|_2 (b with its mean removed); |r|/|b| is also the ratio of the
+    divergence left after projection to the divergence of u~."""
+    max_iterations: int = 2000
+    """Iterations before the solve stops unconverged (counted in PressureSolveStats.unconverged_solves)."""
+    warm_start: bool = True
+    """Start from the last solution, scaled by its A-norm-optimal factor (never worse than a cold start)."""
+    smoothing_sweeps: int = 1
+    """Multigrid: red-black Gauss-Seidel sweeps before and after each coarse correction."""
+    coarsest_sweeps: int = 4
+    """Multigrid: red-black sweep pairs on the coarsest level (after the first red half sweep)."""
+    coarsest_cells_per_axis: int = 2
+    """Multigrid: coarsen until no axis has more cells than this (the coarsest level is solved by a
+    single thread's mean removal plus the sweeps above, so keep it tiny)."""
+
+    def __post_init__(self):
+        if self.method not in PRESSURE_METHODS:
+            raise ValueError(f"PressureOptions.method must be one of {PRESSURE_METHODS}, got {self.method!r}")
+        if not 0.0 < self.tolerance < 1.0:
+            raise ValueError(f"PressureOptions.tolerance must be in (0, 1), got {self.tolerance}")
+        if self.max_iterations < 1 or self.smoothing_sweeps < 1 or self.coarsest_sweeps < 0 or self.coarsest_cells_per_axis < 1:
+            raise ValueError(f"PressureOptions: counts out of range in {self}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FluidModel:
+    """What does not change during a run."""
+
+    grid: FluidGrid
+    gravity: tuple[float, float, float] = (0.0, -9.81, 0.0)
+    """Gravitational acceleration [m/s^2]."""
+    time_scheme: str = "euler"
+    """"euler": the seed's forward Euler; "ab2": second-order Adams-Bashforth for the explicit terms
+    (advection, viscosity, gravity; the first step is Euler)."""
+    cfl_number: float = 0.5
+    """C in the limit dt <= C h / max(|u| + |v| + |w|)."""
+    pressure: PressureOptions = PressureOptions()
+
+    def __post_init__(self):
+        if self.time_scheme not in TIME_SCHEMES:
+            raise ValueError(f"FluidModel.time_scheme must be one of {TIME_SCHEMES}, got {self.time_scheme!r}")
+        if not 0.0 < self.cfl_number <= 1.0:
+            raise ValueError(f"FluidModel.cfl_number must be in (0, 1], got {self.cfl_number}")
+        if len(self.gravity) != 3:
+            raise ValueError(f"FluidModel.gravity must have three components, got {self.gravity}")
+
+
+@dataclass(kw_only=True)
+class FluidState:
+    """What a fluid step advances (all float32 device arrays; cell arrays have shape grid.shape)."""
+
+    velocity: FaceField
+    """Face-normal velocity [m/s]."""
+    pressure: wp.array
+    """p per cell [Pa] (mean zero; only its gradient matters)."""
+    pressure_increment: wp.array
+    """phi = p^{n+1} - p^n of the projection that produced this state [Pa], float64 (the solver's
+    solution vector; see kernels/pressure.py for why): the next solve's warm start."""
+    density: wp.array
+    """rho per cell [kg/m^3]; state_out.density holds rho^{n+1} when a step is taken."""
+    viscosity: wp.array
+    """Dynamic viscosity mu per cell [Pa s]."""
+    tendency: FaceField | None
+    """AB2 only: explicit tendency G of the step that produced this state [N/m^3]."""
+    has_tendency: wp.array
+    """int32, shape (1,): 1 once ``tendency`` holds a G (so AB2's first step is Euler)."""
+
+    def assign(self, other: FluidState) -> None:
+        """Copy every field of ``other`` into this state (same grid)."""
+        self.velocity.assign(other.velocity)
+        for name in ("pressure", "pressure_increment", "density", "viscosity", "has_tendency"):
+            getattr(self, name).assign(getattr(other, name))
+        if self.tendency is not None and other.tendency is not None:
+            self.tendency.assign(other.tendency)
+
+
+# --- pressure solver -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PressureSolveStats:
+    """Read back from the device after a solve (this synchronises; keep it out of the step loop)."""
+
+    iterations: int
+    """CG iterations of the last solve."""
+    relative_residual: float
+    """|r|/|b| after the last solve: of the true residual b - A phi once the recurrence has converged
+    (kernels/pressure.py, residual replacement), else of the recurrence."""
+    initial_relative_residual: float
+    """|r0|/|b| of the last solve's initial guess (1 for a cold start)."""
+    solves: int
+    total_iterations: int
+    unconverged_solves: int
+    """Solves that stopped at max_iterations above the tolerance (sticky)."""
+    restarts: int
+    """Restarts from the true residual when the recurrence had drifted (sticky)."""
+
+
+@dataclass
+class _Level:
+    shape: tuple[int, int, int]
+    beta: tuple[wp.array, wp.array, wp.array]
+    x: wp.array  # correction
+    b: wp.array  # right-hand side
+    r: wp.array | None  # residual scratch (not on the coarsest level)
+
+
+def _launch_tiled(kernel, cell_count: int, inputs: list, device) -> None:
+    """Launch a reducing kernel over ``cell_count`` cells, one tile per block."""
+    block = _CUDA_BLOCK if device.is_cuda else 1
+    wp.launch_tiled(kernel, dim=[(cell_count + block - 1) // block], inputs=inputs, block_dim=block, device=device)
+
+
+class PressureSolver:
+    """Preconditioned CG for A phi = b, A = -h^2 div(beta grad), beta = 1/rho_face (kernels/pressure.py).
+
+    Usage: ``set_density(rho)`` (once per step, rho^{n+1}), fill ``rhs`` [m^2/s^2], then ``solve``.
+    Everything stays on the device; ``stats()`` reads the counters back.
+    """
+
+    def __init__(self, grid: FluidGrid, *, options: PressureOptions = PressureOptions(), device=None):
+        self.grid = grid
+        self.options = options
+        self.device = wp.get_device(device)
+        n = grid.shape
+        zeros = lambda shape: wp.zeros(shape, dtype=wp.float32, device=self.device)  # noqa: E731
+        self.rhs = zeros(n)
+        """b per cell [m^2/s^2]; input of ``solve``, which removes its mean in place."""
+        self._r = zeros(n)
+        self._p = zeros(n)
+        self._q = zeros(n)
+        self._jacobi = options.method == "jacobi"
+        self.beta = tuple(zeros(grid.face_shape(a)) for a in range(3))
+        """Face coefficients 1/rho_face [m^3/kg] (0 on walls), set by ``set_density``."""
+        self._diag_inv = zeros(n) if self._jacobi else None
+        self._levels: list[_Level] = []
+        if not self._jacobi:
+            self._z = zeros(n)
+            self._build_levels()
+        else:
+            self._z = None
+        self._scalars = wp.zeros(pk.SCALAR_COUNT, dtype=wp.float64, device=self.device)
+        self._counters = wp.zeros(pk.COUNTER_COUNT, dtype=wp.int32, device=self.device)
+        self._keep_going = wp.zeros(1, dtype=wp.int32, device=self.device)
+        self._n = wp.vec3i(*n)
+        self._tolerance_sq = float(options.tolerance) ** 2
+
+    @property
+    def level_shapes(self) -> list[tuple[int, int, int]]:
+        """Cells per axis of each multigrid level, finest first (empty for Jacobi)."""
+        return [lev.shape for lev in self._levels]
+
+    def _build_levels(self) -> None:
+        shapes = [self.grid.shape]
+        while max(shapes[-1]) > self.options.coarsest_cells_per_axis:
+            shapes.append(tuple((n + 1) // 2 for n in shapes[-1]))
+        for index, shape in enumerate(shapes):
+            if index == 0:
+                beta, x, b = self.beta, self._z, self._r
+            else:
+                beta = tuple(wp.zeros(tuple(n + (1 if a == axis else 0) for a, n in enumerate(shape)), dtype=wp.float32, device=self.device) for axis in range(3))
+                x = wp.zeros(shape, dtype=wp.float32, device=self.device)
+                b = wp.zeros(shape, dtype=wp.float32, device=self.device)
+            r = wp.zeros(shape, dtype=wp.float32, device=self.device) if index < len(shapes) - 1 else None
+            self._levels.append(_Level(shape=shape, beta=beta, x=x, b=b, r=r))
+
+    # -- set-up per step --
+
+    def set_density(self, density: wp.array) -> None:
+        """Face coefficients from the cell density rho^{n+1} [kg/m^3] on every level."""
+        nx, ny, nz = self.grid.shape
+        wp.launch(pk.face_coefficients, dim=(nx + 1, ny + 1, nz + 1), inputs=[density, *self.beta], device=self.device)
+        for fine, coarse in zip(self._levels[:-1], self._levels[1:]):
+            cx, cy, cz = coarse.shape
+            wp.launch(mgk.coarsen_coefficients, dim=(cx + 1, cy + 1, cz + 1), inputs=[*fine.beta, *coarse.beta], device=self.device)
+        if self._jacobi:
+            wp.launch(pk.inverse_diagonal, dim=self.grid.shape, inputs=[*self.beta, self._diag_inv], device=self.device)
+
+    # -- preconditioner --
+
+    def _smooth(self, level: _Level, color: int, from_zero: bool) -> None:
+        nx, ny, nz = level.shape
+        wp.launch(
+            mgk.smooth_red_black, dim=(nx, ny, (nz + 1) // 2), inputs=[color, int(from_zero), *level.beta, level.b, level.x], device=self.device
+        )
+
+    def _vcycle(self) -> None:
+        """z = M r: one symmetric V-cycle on level 0's (b = r, x = z)."""
+        levels = self._levels
+        sweeps = self.options.smoothing_sweeps
+        for index, (fine, coarse) in enumerate(zip(levels[:-1], levels[1:])):
+            for sweep in range(sweeps):
+                self._smooth(fine, 0, from_zero=sweep == 0)
+                self._smooth(fine, 1, from_zero=False)
+            wp.launch(mgk.residual, dim=fine.shape, inputs=[*fine.beta, fine.b, fine.x, fine.r], device=self.device)
+            wp.launch(mgk.restrict_residual, dim=coarse.shape, inputs=[int(index == 0), self._scalars, fine.r, coarse.b], device=self.device)
+        coarsest = levels[-1]
+        wp.launch(mgk.remove_mean_serial, dim=1, inputs=[coarsest.b], device=self.device)
+        self._smooth(coarsest, 0, from_zero=True)
+        for _ in range(self.options.coarsest_sweeps):
+            self._smooth(coarsest, 1, from_zero=False)
+            self._smooth(coarsest, 0, from_zero=False)
+        wp.launch(mgk.remove_mean_serial, dim=1, inputs=[coarsest.x], device=self.device)
+        for fine, coarse in reversed(list(zip(levels[:-1], levels[1:]))):
+            wp.launch(mgk.prolong_add, dim=fine.shape, inputs=[coarse.x, fine.x], device=self.device)
+            for _ in range(sweeps):
+                self._smooth(fine, 1, from_zero=False)
+                self._smooth(fine, 0, from_zero=False)
+
+    def apply_preconditioner(self, *, residual: wp.array, result: wp.array) -> None:
+        """result = M residual with M one multigrid V-cycle. Uses the solver's work arrays; for tests
+        and diagnostics (``set_density`` first)."""
+        if self._jacobi:
+            raise ValueError("apply_preconditioner is for the multigrid preconditioner")
+        wp.copy(self._r, residual)
+        self._vcycle()
+        wp.copy(result, self._z)
+
+    # -- solve --
+
+    def _iteration(self) -> None:
+        n, dev = self._n, self.device
+        count = self.grid.cell_count
+        jacobi = int(self._jacobi)
+        if not self._jacobi:
+            self._vcycle()
+            _launch_tiled(pk.dot_rz, count, [n, self._r, self._z, self._scalars], dev)
+        wp.launch(pk.update_direction, dim=self.grid.shape, inputs=[jacobi, self._r, self._z, self._diag_inv, self._scalars, self._p], device=dev)
+        _launch_tiled(pk.apply_operator_dot, count, [n, *self.beta, self._p, self._scalars, self._q], dev)
+        _launch_tiled(pk.update_solution, count, [n, jacobi, self._p, self._q, self._z, self._diag_inv, self._scalars, self._solution, self._r], dev)
+        _launch_tiled(
+            pk.replace_residual, count, [n, jacobi, self._tolerance_sq, *self.beta, self.rhs, self._solution, self._diag_inv, self._scalars, self._r], dev
+        )
+        wp.launch(
+            pk.iterate_scalars, dim=1, inputs=[n, self._tolerance_sq, self.options.max_iterations, self._scalars, self._counters, self._keep_going], device=dev
+        )
+
+    def solve(self, *, solution_in: wp.array, solution_out: wp.array, pressure_in: wp.array | None = None, pressure_out: wp.array | None = None) -> None:
+        """Solve A phi = rhs for phi [Pa] into ``solution_out`` (float64, mean zero), starting from
+        ``solution_in`` (float64) if warm-starting (it may be the same array). If ``pressure_in`` and
+        ``pressure_out`` are given (may alias), also p_out = p_in + phi. Launches only: no host sync."""
+        n, dev = self._n, self.device
+        count = self.grid.cell_count
+        warm = int(self.options.warm_start)
+        jacobi = int(self._jacobi)
+        _launch_tiled(pk.sum_cells, count, [n, self.rhs, self._scalars, pk.S_SUM_B], dev)
+        _launch_tiled(pk.begin_solve, count, [n, warm, *self.beta, solution_in, self.rhs, self._q, self._scalars], dev)
+        _launch_tiled(pk.start_solve, count, [n, warm, jacobi, solution_in, self.rhs, self._q, self._diag_inv, self._scalars, solution_out, self._r], dev)
+        wp.launch(
+            pk.init_scalars, dim=1, inputs=[n, self._tolerance_sq, self.options.max_iterations, self._scalars, self._counters, self._keep_going], device=dev
+        )
+        self._solution = solution_out
+        wp.capture_while(self._keep_going, self._iteration)
+        has_pressure = int(pressure_in is not None and pressure_out is not None)
+        wp.launch(
+            pk.remove_mean_and_accumulate, dim=self.grid.shape, inputs=[n, has_pressure, self._scalars, solution_out, pressure_in, pressure_out], device=dev
+        )
+
+    def stats(self) -> PressureSolveStats:
+        """Counters of the last solve (synchronises with the device)."""
+        s = self._scalars.numpy()
+        c = self._counters.numpy()
+        bb = s[pk.S_BB]
+        rel = lambda rr: float(math.sqrt(rr / bb)) if bb > 0.0 else 0.0  # noqa: E731
+        return PressureSolveStats(
+            iterations=int(c[pk.C_ITER]),
+            relative_residual=rel(s[pk.S_RR_LAST]),
+            initial_relative_residual=rel(s[pk.S_RR_INIT]),
+            solves=int(c[pk.C_SOLVES]),
+            total_iterations=int(c[pk.C_TOTAL_ITER]),
+            unconverged_solves=int(c[pk.C_UNCONVERGED]),
+            restarts=int(c[pk.C_RESTARTS]),
+        )
+
+
+# --- stability -------------------------------------------------------------------------------
+
+
+class FluidStabilityError(RuntimeError):
+    """A fluid step was taken with dt above one of the explicit limits."""
+
+
+@dataclass(frozen=True)
+class StabilityReport:
+    """Explicit-step limits of the last ``check_stability`` [s] and the sticky record since reset."""
+
+    dt_cfl: float
+    """C h / max over cells of (|u| + |v| + |w|)."""
+    dt_viscous: float
+    """rho_min h^2 / (6 mu_max)."""
+    dt_advection: float
+    """2 nu_min / max over cells of |u|^2 (central advection with forward Euler)."""
+    worst_ratio: float
+    """Largest dt / min(limits) seen by any check since the record was reset."""
+    violations: int
+    """Checks that found dt above a limit."""
+
+    @property
+    def dt_max(self) -> float:
+        return min(self.dt_cfl, self.dt_viscous, self.dt_advection)
+
+
+# --- solver ----------------------------------------------------------------------------------
+
+
+class FluidSolver:
+    """Advances a FluidState: momentum predictor, projection, stability check (see the module doc)."""
+
+    def __init__(self, model: FluidModel, *, device=None):
+        self.model = model
+        self.device = wp.get_device(device)
+        self.pressure = PressureSolver(model.grid, options=model.pressure, device=self.device)
+        self.wall_angular_velocity = wp.zeros(2, dtype=wp.float32, device=self.device)
+        """End-plate angular velocity about +z [rad/s]: [0] plate z = z0, [1] plate z = z0 + nz h.
+        A device array, so a kernel inside a captured step may change it (spin-up)."""
+        self._grid = model.grid.device_struct()
+        self._gravity = wp.vec3(*model.gravity)
+        self._scheme = gk.SCHEME_AB2 if model.time_scheme == "ab2" else gk.SCHEME_EULER
+        self._extrema = wp.zeros(gk.EXTREMA_COUNT, dtype=wp.float32, device=self.device)
+        wp.launch(gk.init_extrema, dim=1, inputs=[self._extrema], device=self.device)
+        self._limits = wp.zeros(gk.LIMITS_COUNT, dtype=wp.float32, device=self.device)
+
+    # -- states --
+
+    def state(self, *, density: float | np.ndarray, viscosity: float | np.ndarray) -> FluidState:
+        """A fluid at rest with p = 0. density [kg/m^3] and viscosity [Pa s]: a number or an array of
+        shape grid.shape."""
+        grid, dev = self.model.grid, self.device
+
+        def cells(value):
+            a = np.broadcast_to(np.asarray(value, dtype=np.float32), grid.shape)
+            return wp.array(np.ascontiguousarray(a), dtype=wp.float32, device=dev)
+
+        return FluidState(
+            velocity=FaceField.zeros(grid, device=dev),
+            pressure=wp.zeros(grid.shape, dtype=wp.float32, device=dev),
+            pressure_increment=wp.zeros(grid.shape, dtype=wp.float64, device=dev),
+            density=cells(density),
+            viscosity=cells(viscosity),
+            tendency=FaceField.zeros(grid, device=dev) if self._scheme == gk.SCHEME_AB2 else None,
+            has_tendency=wp.zeros(1, dtype=wp.int32, device=dev),
+        )
+
+    def set_wall_angular_velocity(self, *, bottom: float, top: float) -> None:
+        """Host helper: end-plate angular velocities [rad/s] (z = z0 and z = z0 + nz h)."""
+        self.wall_angular_velocity.assign(np.array([bottom, top], dtype=np.float32))
+
+    # -- (a) momentum --
+
+    def advance_momentum(self, *, state_in: FluidState, state_out: FluidState, dt: float, force: FaceField | None = None) -> None:
+        """Provisional velocity into state_out.velocity:
+        rho^{n+1} u~ = rho^n u^n + dt (G* - grad p^n + force), G = -div(rho u u) + div(mu (grad u + grad u^T)) + rho g,
+        G* = G^n (Euler) or 3/2 G^n - 1/2 G^{n-1} (AB2). Reads u^n, p^n, rho^n, mu^n from state_in and
+        rho^{n+1} from state_out.density. dt [s]; force [N/m^3] per face (e.g. particle forcing) or None."""
+        grid = self.model.grid
+        ab2 = self._scheme == gk.SCHEME_AB2
+        u, v, w = state_in.velocity.components
+        for axis in range(3):
+            wp.launch(
+                gk.advance_momentum,
+                dim=grid.face_shape(axis),
+                inputs=[
+                    axis,
+                    self._grid,
+                    float(dt),
+                    self._gravity,
+                    self._scheme,
+                    u,
+                    v,
+                    w,
+                    state_in.density,
+                    state_in.viscosity,
+                    state_in.pressure,
+                    state_out.density,
+                    self.wall_angular_velocity,
+                    force.components[axis] if force is not None else None,
+                    int(force is not None),
+                    state_in.tendency.components[axis] if ab2 else None,
+                    state_in.has_tendency,
+                    state_out.velocity.components[axis],
+                    state_out.tendency.components[axis] if ab2 else None,
+                ],
+                device=self.device,
+            )
+        if ab2:
+            wp.launch(gk.mark_tendency, dim=1, inputs=[state_out.has_tendency], device=self.device)
+
+    # -- (b) projection --
+
+    def project(self, *, state_in: FluidState, state_out: FluidState, dt: float) -> None:
+        """Make state_out.velocity (u~) divergence-free with rho^{n+1} = state_out.density:
+        div((1/rho) grad phi) = div(u~)/dt, u = u~ - (dt/rho) grad phi, p^{n+1} = p^n + phi.
+        Warm start from state_in.pressure_increment; phi is kept in state_out.pressure_increment."""
+        grid, dev = self.model.grid, self.device
+        h = float(grid.spacing)
+        self.pressure.set_density(state_out.density)
+        u, v, w = state_out.velocity.components
+        wp.launch(gk.projection_rhs, dim=grid.shape, inputs=[u, v, w, h, float(dt), self.pressure.rhs], device=dev)
+        self.pressure.solve(
+            solution_in=state_in.pressure_increment,
+            solution_out=state_out.pressure_increment,
+            pressure_in=state_in.pressure,
+            pressure_out=state_out.pressure,
+        )
+        n = wp.vec3i(*grid.shape)
+        for axis in range(3):
+            wp.launch(
+                gk.correct_velocity,
+                dim=grid.face_shape(axis),
+                inputs=[axis, n, h, float(dt), state_out.pressure_increment, self.pressure.beta[axis], state_out.velocity.components[axis]],
+                device=dev,
+            )
+
+    # -- (c) stability --
+
+    def check_stability(self, *, state: FluidState, dt: float) -> None:
+        """Evaluate the explicit limits for a step of ``dt`` [s] from ``state`` on the device and
+        record them (read with ``stability()``; ``raise_if_unstable()`` turns a violation into an error)."""
+        grid = self.model.grid
+        u, v, w = state.velocity.components
+        _launch_tiled(gk.stability_extrema, grid.cell_count, [wp.vec3i(*grid.shape), u, v, w, state.density, state.viscosity, self._extrema], self.device)
+        wp.launch(
+            gk.stability_limits,
+            dim=1,
+            inputs=[float(grid.spacing), float(dt), float(self.model.cfl_number), self._extrema, self._limits],
+            device=self.device,
+        )
+
+    def stability(self) -> StabilityReport:
+        """The limits of the last check and the sticky record (synchronises)."""
+        lim = self._limits.numpy()
+        return StabilityReport(
+            dt_cfl=float(lim[gk.LIM_DT_CFL]),
+            dt_viscous=float(lim[gk.LIM_DT_VISCOUS]),
+            dt_advection=float(lim[gk.LIM_DT_ADVECTION]),
+            worst_ratio=float(lim[gk.LIM_WORST_RATIO]),
+            violations=int(lim[gk.LIM_VIOLATIONS]),
+        )
+
+    def raise_if_unstable(self) -> StabilityReport:
+        """Raise FluidStabilityError if any check since the last reset found dt above a limit."""
+        report = self.stability()
+        if report.violations > 0:
+            raise FluidStabilityError(
+                f"fluid dt exceeded an explicit limit in {report.violations} check(s), worst dt/limit = {report.worst_ratio:.3g}; "
+                f"last limits: CFL {report.dt_cfl:.3g} s, viscous {report.dt_viscous:.3g} s, central advection {report.dt_advection:.3g} s"
+            )
+        return report
+
+    def reset_stability(self) -> None:
+        self._limits.zero_()
+
+    # -- convenience --
+
+    def step(self, *, state_in: FluidState, state_out: FluidState, dt: float, force: FaceField | None = None) -> None:
+        """One liquid-only step (check, advance, project) with rho and mu unchanged: copies
+        state_in's density and viscosity into state_out first."""
+        wp.copy(state_out.density, state_in.density)
+        wp.copy(state_out.viscosity, state_in.viscosity)
+        self.check_stability(state=state_in, dt=dt)
+        self.advance_momentum(state_in=state_in, state_out=state_out, dt=dt, force=force)
+        self.project(state_in=state_in, state_out=state_out, dt=dt)
+
+    def divergence(self, state: FluidState) -> np.ndarray:
+        """div(u) per cell [1/s] (host copy; diagnostics and tests)."""
+        grid = self.model.grid
+        out = wp.zeros(grid.shape, dtype=wp.float32, device=self.device)
+        wp.launch(gk.divergence, dim=grid.shape, inputs=[*state.velocity.components, float(grid.spacing), out], device=self.device)
+        return out.numpy()
