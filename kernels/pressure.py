@@ -61,7 +61,7 @@ S_RZ_OLD = wp.constant(1)  # r.z of the previous iteration (0 before the first)
 S_RZ_NEXT = wp.constant(2)  # r.z accumulated by update_solution (Jacobi)
 S_PQ = wp.constant(3)  # p.Ap
 S_RR = wp.constant(4)  # r.r being accumulated
-S_BB = wp.constant(5)  # |b|^2 after mean removal
+S_BB = wp.constant(5)  # |b|^2 after mean removal, of the current (last) solve
 S_SUM_B = wp.constant(6)  # sum of b before mean removal
 S_XB = wp.constant(7)  # x0.b (warm start)
 S_XAX = wp.constant(8)  # x0.A x0 (warm start)
@@ -75,7 +75,8 @@ S_RZ_CROSS_LAST = wp.constant(15)  # r_k.z_{k-1}, used by update_direction
 S_RR_TRUE = wp.constant(16)  # |b - A x|^2, accumulated when the recursion reports convergence
 S_RZ_TRUE = wp.constant(17)  # its r.z for Jacobi
 S_SUM_X_NEXT = wp.constant(18)  # sum of x being accumulated (start_solve, update_solution)
-SCALAR_COUNT = 19
+S_BB_NEXT = wp.constant(19)  # |b|^2 being accumulated by begin_solve
+SCALAR_COUNT = 20
 
 # slots of the int32 counter buffer
 C_ITER = wp.constant(0)  # iterations of the current (last) solve
@@ -234,7 +235,7 @@ def begin_solve(
     xb = block_sum(xb)
     xax = block_sum(xax)
     if lane == 0:
-        wp.atomic_add(scalars, S_BB, bb)
+        wp.atomic_add(scalars, S_BB_NEXT, bb)
         wp.atomic_add(scalars, S_XB, xb)
         wp.atomic_add(scalars, S_XAX, xax)
 
@@ -313,7 +314,10 @@ def init_scalars(
     counters: wp.array(dtype=wp.int32),
     keep_going: wp.array(dtype=wp.int32),
 ):
-    """One thread, before the loop: convergence flag of the initial guess; resets accumulators."""
+    """One thread, before the loop: convergence flag of the initial guess; resets accumulators
+    (every slot a kernel accumulates into is reset by the scalar kernel that consumes it)."""
+    scalars[S_BB] = scalars[S_BB_NEXT]
+    scalars[S_BB_NEXT] = wp.float64(0.0)
     rr = scalars[S_RR]
     scalars[S_RR_INIT] = rr
     scalars[S_RR_LAST] = rr

@@ -1,6 +1,7 @@
 """Liquid solver against known flows: operator order, a manufactured no-slip flow (space and time
 order), the steady flow under a rotating end plate, a stratified liquid at rest, stability limits,
-and graph capture of a whole step. CPU device, 6x48x48 to 32^3 grids."""
+and graph capture of a whole step. On the ``device`` fixture (the CPU unless
+WARP_TUMBLER_TEST_DEVICE is set), 48x48x6 to 32^3 grids."""
 
 import math
 
@@ -15,10 +16,10 @@ AMPLITUDE = 0.3  # manufactured flow: |u| up to ~1.4 m/s in the unit box
 OMEGA = 20.0  # [rad/s] its time modulation T(t) = 1 + 0.5 sin(OMEGA t)
 
 
-def unit_box_solver(n, *, scheme="euler", tolerance=1e-7):
+def unit_box_solver(n, *, device, scheme="euler", tolerance=1e-7):
     grid = FluidGrid(shape=(n, n, n), spacing=1.0 / n)
     model = FluidModel(grid=grid, gravity=(0.0, 0.0, 0.0), time_scheme=scheme, pressure=PressureOptions(tolerance=tolerance))
-    solver = FluidSolver(model, device="cpu")
+    solver = FluidSolver(model, device=device)
     x = grid.cell_centres()
     states = [solver.state(density=fh.box_density(*x), viscosity=fh.box_viscosity(*x)) for _ in range(2)]
     return grid, solver, states
@@ -30,14 +31,14 @@ def interior(a, axis):
 
 
 @pytest.mark.parametrize("n", [16])
-def test_momentum_operator_second_order(n):
+def test_momentum_operator_second_order(n, device):
     """G = -div(rho u u) + div(mu (grad u + grad u^T)) with variable rho (ratio 2.7) and mu (ratio 3):
     the discrete operator on a smooth field converges to the exact one at second order in the max
     norm over all interior faces (walls included). Measured rates 3.6 -> 3.9 error ratios (8/16/32);
     asserted: error ratio >= 3.5 from n to 2n (order >= 1.8)."""
     errors = []
     for m in (n, 2 * n):
-        grid, solver, (state_in, state_out) = unit_box_solver(m)
+        grid, solver, (state_in, state_out) = unit_box_solver(m, device=device)
         state_in.velocity.assign([fh.box_flow(a, *grid.face_centres(a)).astype(np.float32) for a in range(3)])
         solver.advance_momentum(state_in=state_in, state_out=state_out, dt=1.0)  # p = 0, g = 0, rho^{n+1} = rho^n
         rho_cells = fh.box_density(*grid.cell_centres())
@@ -54,13 +55,13 @@ def test_momentum_operator_second_order(n):
     assert errors[0] / errors[1] >= 3.5, errors
 
 
-def run_box_flow(n, *, scheme, dt, steps, tolerance=1e-7):
+def run_box_flow(n, *, scheme, dt, steps, device, tolerance=1e-7):
     """March the manufactured flow from its exact (discretely solenoidal) initial field; the forcing
     is evaluated at t_n (Euler) or t_{n+1/2} (AB2), each scheme's consistent point."""
-    grid, solver, (state, scratch) = unit_box_solver(n, scheme=scheme, tolerance=tolerance)
+    grid, solver, (state, scratch) = unit_box_solver(n, scheme=scheme, tolerance=tolerance, device=device)
     forcing = fh.BoxFlowForcing(grid, amplitude=AMPLITUDE, omega=OMEGA)
     state.velocity.assign([f.astype(np.float32) for f in fh.box_flow_discrete_curl(grid, AMPLITUDE * forcing.time_factor(0.0)[0])])
-    force = FaceField.zeros(grid, device="cpu")
+    force = FaceField.zeros(grid, device=device)
     offset = 0.5 * dt if scheme == "ab2" else 0.0
     for k in range(steps):
         force.assign(forcing.force(k * dt + offset))
@@ -71,7 +72,7 @@ def run_box_flow(n, *, scheme, dt, steps, tolerance=1e-7):
     return grid, state, forcing.exact(steps * dt)
 
 
-def test_manufactured_flow_second_order_in_space():
+def test_manufactured_flow_second_order_in_space(device):
     """Forced, time-modulated 3D flow in a no-slip box (every wall at rest), variable rho and mu,
     AB2 with dt proportional to h (so the O(dt^2) time error also falls as h^2). Max-norm velocity
     error after 0.04 s: rate >= 1.8 from 16^3 to 32^3 (measured 1.93-1.99 with Euler at dt ~ h^2;
@@ -79,28 +80,28 @@ def test_manufactured_flow_second_order_in_space():
     globally -- this test is where that would show)."""
     errors = []
     for n, dt in ((16, 0.002), (32, 0.001)):
-        _, state, exact = run_box_flow(n, scheme="ab2", dt=dt, steps=int(round(0.04 / dt)))
+        _, state, exact = run_box_flow(n, scheme="ab2", dt=dt, steps=int(round(0.04 / dt)), device=device)
         errors.append(max(np.abs(state.velocity.components[a].numpy() - exact[a]).max() for a in range(3)) / max(np.abs(e).max() for e in exact))
     rate = math.log2(errors[0] / errors[1])
     assert rate >= 1.8, (errors, rate)
 
 
 @pytest.mark.parametrize("scheme, order", [("euler", 1.0), ("ab2", 2.0)])
-def test_time_error_shrinks_at_scheme_order(scheme, order):
+def test_time_error_shrinks_at_scheme_order(scheme, order, device):
     """Same flow on a fixed 16^3 grid to t = 0.048 s with dt = 3, 1.5, 0.75 ms: the change between
     successive halvings (Richardson, so the space error cancels) falls by 2^order. Measured 0.98-0.99
     (Euler) and 1.95-2.01 (AB2); asserted within 0.2 of the order. Solver tolerance 1e-7 keeps the
     projection's error far below the smallest change (~2e-5 of |u| for AB2)."""
     runs = []
     for dt in (0.003, 0.0015, 0.00075):
-        _, state, _ = run_box_flow(16, scheme=scheme, dt=dt, steps=int(round(0.048 / dt)))
+        _, state, _ = run_box_flow(16, scheme=scheme, dt=dt, steps=int(round(0.048 / dt)), device=device)
         runs.append([c.numpy().astype(np.float64) for c in state.velocity.components])
     changes = [max(np.abs(a - b).max() for a, b in zip(runs[i], runs[i + 1])) for i in range(2)]
     rate = math.log2(changes[0] / changes[1])
     assert abs(rate - order) <= 0.2, (changes, rate)
 
 
-def test_rotating_end_plate_reaches_steady_lubrication_flow():
+def test_rotating_end_plate_reaches_steady_lubrication_flow(device):
     """A liquid between a plate at rest (z = 0) and an end plate turning at Omega (z = W), in a box
     8 W wide with side walls at rest, Re = Omega W^2 / nu = 0.014 (Stokes). Far from the side walls the
     steady solution is plane Couette Omega (z/W) e_z x r plus the lubrication flow that returns the
@@ -121,7 +122,7 @@ def test_rotating_end_plate_reaches_steady_lubrication_flow():
     n_xy = aspect * nz
     grid = FluidGrid(shape=(n_xy, n_xy, nz), spacing=h, origin=(-0.5 * n_xy * h, -0.5 * n_xy * h, 0.0))
     density, nu, omega = 919.0, 1.0e-4, 0.01
-    solver = FluidSolver(FluidModel(grid=grid, gravity=(0.0, 0.0, 0.0), pressure=PressureOptions(tolerance=1e-6)), device="cpu")
+    solver = FluidSolver(FluidModel(grid=grid, gravity=(0.0, 0.0, 0.0), pressure=PressureOptions(tolerance=1e-6)), device=device)
     solver.set_wall_angular_velocity(bottom=0.0, top=omega)
     state, scratch = (solver.state(density=density, viscosity=nu * density) for _ in range(2))
     dt = 0.8 * h * h / (6.0 * nu)
@@ -151,7 +152,7 @@ def test_rotating_end_plate_reaches_steady_lubrication_flow():
     assert np.abs(velocity[2][core]).max() <= 2e-3 * scale
 
 
-def test_stratified_liquid_stays_at_rest():
+def test_stratified_liquid_stays_at_rest(device):
     """Oil (919) over a glass-density layer (2490), a tanh interface two cells wide, gravity -y, 100
     steps of half the viscous limit. rho = rho(y) makes rho_face g an exact discrete gradient, so
     the discrete hydrostatic state is exact and only the projection's residual (tol 1e-6 relative
@@ -160,7 +161,7 @@ def test_stratified_liquid_stays_at_rest():
     hydrostatic: dp/dy = -rho_face g to 1e-5 of rho g."""
     n, h = 16, 0.005
     grid = FluidGrid(shape=(n, n, n), spacing=h)
-    solver = FluidSolver(FluidModel(grid=grid, gravity=(0.0, -9.81, 0.0), pressure=PressureOptions(tolerance=1e-6)), device="cpu")
+    solver = FluidSolver(FluidModel(grid=grid, gravity=(0.0, -9.81, 0.0), pressure=PressureOptions(tolerance=1e-6)), device=device)
     _, y, _ = grid.cell_centres()
     rho = 919.0 + (2490.0 - 919.0) * 0.5 * (1.0 - np.tanh((y - 0.5 * n * h) / (2.0 * h)))
     mu = 919.0 * 7.0e-5
@@ -177,13 +178,13 @@ def test_stratified_liquid_stays_at_rest():
     assert np.abs(np.diff(p, axis=1) / h + rho_face * 9.81).max() <= 1e-5 * rho.max() * 9.81
 
 
-def test_stability_limits_reported_and_enforced():
+def test_stability_limits_reported_and_enforced(device):
     """check_stability computes the three limits on the device: CFL C h / max(|u|+|v|+|w|),
     viscous rho_min h^2 / (6 mu_max), central advection 2 nu_min / max|u|^2 (values checked against
     the formulas to float32 precision); a dt above any of them is recorded and raise_if_unstable
     raises, a dt below is not."""
     grid = FluidGrid(shape=(8, 8, 8), spacing=0.01)
-    solver = FluidSolver(FluidModel(grid=grid, cfl_number=0.5), device="cpu")
+    solver = FluidSolver(FluidModel(grid=grid, cfl_number=0.5), device=device)
     rho = np.full(grid.shape, 919.0)
     rho[0] = 2490.0
     mu = np.full(grid.shape, 0.064)
@@ -208,15 +209,15 @@ def test_stability_limits_reported_and_enforced():
 
 
 @pytest.mark.parametrize("scheme", ["euler", "ab2"])
-def test_captured_step_matches_eager(scheme):
+def test_captured_step_matches_eager(scheme, device):
     """A whole step (check, advance, project with its device-side CG loop) captured as one graph
-    (CPU capture; the same code captures a CUDA graph) replays to the same bits as eager steps,
-    including the end-plate angular velocity read from the device array (changed between replays,
-    as a spin-up kernel would inside the graph)."""
+    replays to the eager steps, including the end-plate angular velocity read from the device
+    array (changed between replays, as a spin-up kernel would inside the graph). Same bits on the
+    CPU; on CUDA (float64 atomics in any order) to 1e-5 of the largest value."""
     grid = FluidGrid(shape=(12, 10, 8), spacing=0.005, origin=(-0.03, -0.025, 0.0))
     results = []
     for captured in (False, True):
-        solver = FluidSolver(FluidModel(grid=grid, time_scheme=scheme), device="cpu")
+        solver = FluidSolver(FluidModel(grid=grid, time_scheme=scheme), device=device)
         _, y, _ = grid.cell_centres()
         state, scratch = (solver.state(density=np.where(y < 0, 2490.0, 919.0), viscosity=0.064) for _ in range(2))
         dt = 0.01
@@ -226,7 +227,7 @@ def test_captured_step_matches_eager(scheme):
             solver.step(state_in=scratch, state_out=state, dt=dt)
 
         if captured:
-            with wp.ScopedCapture("cpu") as capture:
+            with wp.ScopedCapture(device) as capture:
                 two_steps()
         for omega in (0.5, 1.0):
             solver.set_wall_angular_velocity(bottom=omega, top=omega)
@@ -237,5 +238,8 @@ def test_captured_step_matches_eager(scheme):
         results.append([c.numpy() for c in state.velocity.components] + [state.pressure.numpy()])
         assert solver.pressure.stats().unconverged_solves == 0
     for eager, replayed in zip(*results):
-        np.testing.assert_array_equal(replayed, eager)
+        if wp.get_device(device).is_cpu:
+            np.testing.assert_array_equal(replayed, eager)
+        else:
+            np.testing.assert_allclose(replayed, eager, rtol=0, atol=1e-5 * np.abs(eager).max())
     assert np.abs(results[0][0]).max() > 0.0  # the plates did drive a flow

@@ -1,7 +1,7 @@
 """Pressure equation and projection: div(beta grad phi) with beta = 1/rho_face, Jacobi-PCG and MG-PCG.
 
-Every test runs on the CPU device on grids of 16^3 to 64^3; the float64 references live in
-fluid_helpers.py.
+Every test runs on the ``device`` fixture (conftest.py: the CPU unless WARP_TUMBLER_TEST_DEVICE is
+set) on grids of 16^3 to 64^3; the float64 references live in fluid_helpers.py.
 """
 
 import math
@@ -28,7 +28,7 @@ def lattice_density(shape, ratio=2.49 / 0.919, radius=5.0, pitch=11):
     return rho
 
 
-def solve(grid, rho, rhs, *, method, tolerance=1e-6, warm_start=False, initial=None, device="cpu"):
+def solve(grid, rho, rhs, *, method, device, tolerance=1e-6, warm_start=False, initial=None):
     solver = PressureSolver(grid, options=PressureOptions(method=method, tolerance=tolerance, warm_start=warm_start), device=device)
     solver.set_density(wp.array(rho.astype(np.float32), device=device))
     solver.rhs.assign(rhs.astype(np.float32))
@@ -58,7 +58,7 @@ def jump_solution(shape, ratio):
 
 
 @pytest.mark.parametrize("ratio, method", [(2.7, "multigrid"), (1000.0, "jacobi")])
-def test_poisson_second_order_across_density_jump(ratio, method):
+def test_poisson_second_order_across_density_jump(ratio, method, device):
     """Variable-coefficient Poisson, jump of 2.7 (oil/glass) and 1000 aligned with a cell face.
 
     Face density = mean of the two cells makes beta_face the harmonic mean of the two betas, which
@@ -73,7 +73,7 @@ def test_poisson_second_order_across_density_jump(ratio, method):
     for n in (16, 32):
         shape = (n, n, n)
         rho, b, phi_exact = jump_solution(shape, ratio)
-        phi, stats = solve(FluidGrid(shape=shape, spacing=1.0 / n), rho, b, method=method)
+        phi, stats = solve(FluidGrid(shape=shape, spacing=1.0 / n), rho, b, method=method, device=device)
         assert stats.unconverged_solves == 0 and stats.relative_residual <= 1e-6
         errors.append(np.abs(phi - phi_exact).max() / np.abs(phi_exact).max())
     rate = math.log2(errors[0] / errors[1])
@@ -84,7 +84,7 @@ def test_poisson_second_order_across_density_jump(ratio, method):
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_projection_leaves_divergence_below_tolerance(method):
+def test_projection_leaves_divergence_below_tolerance(method, device):
     """After projection, div(u) per cell is below the tolerance times the divergence of u~.
 
     Exact identity of the scheme: h^2 div(u)_c = -dt r_c with r = b - A phi, b = -h^2 div(u~)/dt,
@@ -94,7 +94,7 @@ def test_projection_leaves_divergence_below_tolerance(method):
     """
     grid = FluidGrid(shape=(24, 20, 16), spacing=1.25e-3)
     tolerance = 1e-6
-    solver = FluidSolver(FluidModel(grid=grid, pressure=PressureOptions(method=method, tolerance=tolerance)), device="cpu")
+    solver = FluidSolver(FluidModel(grid=grid, pressure=PressureOptions(method=method, tolerance=tolerance)), device=device)
     rho = lattice_density(grid.shape)
     before = solver.state(density=rho, viscosity=0.064)
     after = solver.state(density=rho, viscosity=0.064)
@@ -120,19 +120,19 @@ def test_projection_leaves_divergence_below_tolerance(method):
 
 
 @pytest.mark.parametrize("shape", [(16, 16, 16), (20, 13, 9)])
-def test_multigrid_preconditioner_is_symmetric_positive(shape):
+def test_multigrid_preconditioner_is_symmetric_positive(shape, device):
     """CG needs M symmetric positive definite on the range of A. The V-cycle is built so (R = P^T/8,
     post-smoothing the reverse of pre-smoothing, projected coarsest solve); check <M a, c> = <a, M c>
     to 1e-5 (float32 V-cycle: ~10 rounding steps of 6e-8 on O(1) sums) and <M a, a> > 0 for random
     mean-zero a, c, with odd sizes (phantom cells) and a density ratio of 2.7."""
     grid = FluidGrid(shape=shape, spacing=1e-3)
-    solver = PressureSolver(grid, options=PressureOptions(method="multigrid"), device="cpu")
-    solver.set_density(wp.array(lattice_density(shape, radius=3.0, pitch=7).astype(np.float32)))
+    solver = PressureSolver(grid, options=PressureOptions(method="multigrid"), device=device)
+    solver.set_density(wp.array(lattice_density(shape, radius=3.0, pitch=7).astype(np.float32), device=device))
     rng = np.random.default_rng(7)
 
     def apply(v):
-        out = wp.zeros(shape, dtype=wp.float32)
-        solver.apply_preconditioner(residual=wp.array(v.astype(np.float32)), result=out)
+        out = wp.zeros(shape, dtype=wp.float32, device=device)
+        solver.apply_preconditioner(residual=wp.array(v.astype(np.float32), device=device), result=out)
         return out.numpy().astype(np.float64)
 
     a, c = (v - v.mean() for v in (rng.standard_normal(shape), rng.standard_normal(shape)))
@@ -141,7 +141,7 @@ def test_multigrid_preconditioner_is_symmetric_positive(shape):
     assert np.sum(ma * a) > 0.0
 
 
-def test_multigrid_and_jacobi_agree():
+def test_multigrid_and_jacobi_agree(device):
     """Both preconditioners solve the same A phi = b. With |r| <= tol |b| for each,
     |phi_mg - phi_j|_2 <= (|r_mg| + |r_j|) / lambda_min <= 2 tol |b| / lambda_min, and
     lambda_min >= beta_min 4 sin^2(pi / 2N) (A >= beta_min times the unit Neumann Laplacian, N the
@@ -153,8 +153,8 @@ def test_multigrid_and_jacobi_agree():
     b = np.cos(np.pi * x[0] / grid.extent[0]) * np.sin(2 * np.pi * x[1] / grid.extent[1]) + 0.3 * np.random.default_rng(1).standard_normal(shape)
     b -= b.mean()
     tolerance = 1e-6
-    phi_mg, stats_mg = solve(grid, rho, b, method="multigrid", tolerance=tolerance)
-    phi_j, stats_j = solve(grid, rho, b, method="jacobi", tolerance=tolerance)
+    phi_mg, stats_mg = solve(grid, rho, b, method="multigrid", tolerance=tolerance, device=device)
+    phi_j, stats_j = solve(grid, rho, b, method="jacobi", tolerance=tolerance, device=device)
     lambda_min = (1.0 / rho.max()) * 4.0 * math.sin(math.pi / (2 * max(shape))) ** 2
     bound = 2.0 * tolerance * np.linalg.norm(b) / lambda_min
     assert np.linalg.norm(phi_mg - phi_j) <= bound
@@ -168,7 +168,7 @@ def test_multigrid_and_jacobi_agree():
     assert stats_mg.iterations < stats_j.iterations / 10
 
 
-def test_multigrid_iterations_flat_with_grid_size():
+def test_multigrid_iterations_flat_with_grid_size(device):
     """Geometric MG as preconditioner: the iteration count to 1e-6 must barely grow from 32^3 to
     64^3 (Jacobi-PCG roughly doubles, as its count grows like N). Allowed: +2 iterations."""
     counts = []
@@ -177,13 +177,13 @@ def test_multigrid_iterations_flat_with_grid_size():
         grid = FluidGrid(shape=shape, spacing=1e-3)
         x = grid.cell_centres()
         b = np.cos(np.pi * x[0] / grid.extent[0]) * np.cos(np.pi * x[1] / grid.extent[1])
-        _, stats = solve(grid, lattice_density(shape), b, method="multigrid")
+        _, stats = solve(grid, lattice_density(shape), b, method="multigrid", device=device)
         counts.append(stats.iterations)
     assert counts[1] <= counts[0] + 2, counts
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_warm_start(method):
+def test_warm_start(method, device):
     """Warm start from the last solution: for a right-hand side 1% away from the last one the
     energy-optimal multiple of the old phi starts at |r0|/|b| ~ 1e-2, so it needs clearly fewer
     iterations than a cold start; from a useless guess (noise) the scaling s = x0.b / x0.A x0 keeps
@@ -194,36 +194,76 @@ def test_warm_start(method):
     x = grid.cell_centres()
     b1 = np.cos(np.pi * x[0] / grid.extent[0]) * np.cos(np.pi * x[1] / grid.extent[1])
     b2 = b1 * 1.01 + 0.01 * np.sin(np.pi * x[2] / grid.extent[2])
-    phi1, _ = solve(grid, rho, b1, method=method)
-    _, cold = solve(grid, rho, b2, method=method)
-    _, warm = solve(grid, rho, b2, method=method, warm_start=True, initial=phi1)
+    phi1, _ = solve(grid, rho, b1, method=method, device=device)
+    _, cold = solve(grid, rho, b2, method=method, device=device)
+    _, warm = solve(grid, rho, b2, method=method, device=device, warm_start=True, initial=phi1)
     assert warm.initial_relative_residual < 0.05
     assert warm.iterations < cold.iterations
     noise = np.random.default_rng(2).standard_normal(shape)
-    _, bad = solve(grid, rho, b2, method=method, warm_start=True, initial=noise)
+    _, bad = solve(grid, rho, b2, method=method, device=device, warm_start=True, initial=noise)
     assert bad.iterations <= cold.iterations + 1
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_captured_solve_matches_eager(method):
+def test_captured_solve_matches_eager(method, device):
     """The whole solve, convergence loop included (wp.capture_while with the test on the device),
-    is graph-captured (CPU capture here; the same code captures a CUDA graph) and replays to the
-    same iterations and the same bits as the eager run (CPU kernels are deterministic)."""
+    is graph-captured and replays to the eager result: the same bits on the CPU (its kernels are
+    deterministic); on CUDA, float64 atomics add in any order, so the same iterations and phi to
+    1e-6 of its size (the solve's own tolerance)."""
     shape = (16, 16, 16)
     grid = FluidGrid(shape=shape, spacing=1e-3)
     rho = lattice_density(shape, radius=3.0, pitch=7)
     b = np.random.default_rng(5).standard_normal(shape)
-    eager, eager_stats = solve(grid, rho, b, method=method)
+    eager, eager_stats = solve(grid, rho, b, method=method, device=device)
 
-    solver = PressureSolver(grid, options=PressureOptions(method=method, warm_start=False), device="cpu")
-    rhs_host = wp.array(b.astype(np.float32))
-    solver.set_density(wp.array(rho.astype(np.float32)))
-    x = wp.zeros(shape, dtype=wp.float64)
-    with wp.ScopedCapture("cpu") as capture:
-        wp.copy(solver.rhs, rhs_host)
+    solver = PressureSolver(grid, options=PressureOptions(method=method, warm_start=False), device=device)
+    rhs = wp.array(b.astype(np.float32), device=device)
+    solver.set_density(wp.array(rho.astype(np.float32), device=device))
+    x = wp.zeros(shape, dtype=wp.float64, device=device)
+    with wp.ScopedCapture(device) as capture:
+        wp.copy(solver.rhs, rhs)
         solver.solve(solution_in=x, solution_out=x)
     x.zero_()
     wp.capture_launch(capture.graph)
     stats = solver.stats()
     assert stats.iterations == eager_stats.iterations
-    np.testing.assert_array_equal(x.numpy(), eager)
+    if wp.get_device(device).is_cpu:
+        np.testing.assert_array_equal(x.numpy(), eager)
+    else:
+        np.testing.assert_allclose(x.numpy(), eager, rtol=0, atol=1e-6 * np.abs(eager).max())
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_repeated_solves_are_identical(method, device):
+    """A stepper calls one solver every step: the device-side accumulators must be reset between
+    solves, so the same problem solved three times (eagerly, then by replaying one captured graph)
+    gives the same iterations, reported residual and phi, and the reported residual is the true one
+    (regression: |b|^2 once accumulated across solves, loosening the tolerance like sqrt(solves))."""
+    shape = (16, 16, 16)
+    grid = FluidGrid(shape=shape, spacing=1e-3)
+    rho = lattice_density(shape, radius=3.0, pitch=7)
+    b = np.random.default_rng(9).standard_normal(shape)
+    solver = PressureSolver(grid, options=PressureOptions(method=method, warm_start=False), device=device)
+    solver.set_density(wp.array(rho.astype(np.float32), device=device))
+    rhs = wp.array(b.astype(np.float32), device=device)
+    x = wp.zeros(shape, dtype=wp.float64, device=device)
+
+    def run():
+        wp.copy(solver.rhs, rhs)
+        solver.solve(solution_in=x, solution_out=x)
+
+    with wp.ScopedCapture(device) as capture:
+        run()
+    results = []
+    for replay in (False, False, True):
+        wp.capture_launch(capture.graph) if replay else run()
+        stats = solver.stats()
+        results.append((stats.iterations, stats.relative_residual, x.numpy().copy()))
+    b64 = b - b.mean()
+    true = np.linalg.norm(b64 - apply_pressure_operator(results[-1][2], rho)) / np.linalg.norm(b64)
+    for iterations, residual, phi in results[1:]:
+        assert iterations == results[0][0]
+        assert residual == pytest.approx(results[0][1], rel=1e-3)
+        np.testing.assert_allclose(phi, results[0][2], rtol=0, atol=1e-6 * np.abs(results[0][2]).max())
+    assert true == pytest.approx(results[-1][1], rel=0.02)  # float32 beta vs float64 reference: ~1e-7
+    assert true <= 1e-6
