@@ -6,8 +6,8 @@ OUT=${OUT:-/tmp/bench-out}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,clocks.sm,clocks.mem,memory.total --format=csv | tee "$OUT/gpu.txt"
 B="python3 benchmarks/bench_dem.py"
-# the DEM tests on the GPU: the same analytic checks the CPU passes
-WARP_TUMBLER_TEST_DEVICE=cuda:0 python3 -m pytest -q -x tests/test_contact_laws.py tests/test_static_stack.py \
+# the DEM tests on the GPU: the same analytic checks the CPU passes (no -x: see every failure)
+WARP_TUMBLER_TEST_DEVICE=cuda:0 python3 -m pytest -q tests/test_contact_laws.py tests/test_static_stack.py \
   tests/test_neighbours.py tests/test_drum.py tests/test_simulate_cli.py 2>&1 | tail -15 | tee "$OUT/gpu_tests.txt"
 $B agree --check .bench/agree_ref_cpu.npz --device cuda:0 --out "$OUT/dem.jsonl"
 for s in 100 1000; do $B drum --scene air_5rpm --substeps-per-launch $s --out "$OUT/dem.jsonl"; done

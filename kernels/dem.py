@@ -276,13 +276,64 @@ def dem_substep(
         status_flags[FLAG_SKIN_OVERRUN] = 1
 
 
+@wp.struct
+class CellGrid:
+    """A uniform grid of cells at least one search radius wide over the drum's bounding box.
+
+    Spheres are binned by atomics into fixed-capacity cells, so a rebuild is three plain kernels
+    (clear, bin, list) that a conditional graph node can hold (wp.HashGrid's radix sort cannot be
+    captured inside one). Positions outside the box are clamped into its edge cells.
+    """
+
+    origin: wp.vec3d  # minimum corner [m]
+    cell_width: wp.float64  # [m], >= the search radius, so partners lie in the 27 cells around
+    dims: wp.vec3i  # cells along x, y, z
+
+
+@wp.func
+def cell_of(grid: CellGrid, x: wp.vec3d):
+    c = wp.vec3i(0)
+    for a in range(3):
+        c[a] = wp.clamp(int(wp.floor((x[a] - grid.origin[a]) / grid.cell_width)), 0, grid.dims[a] - 1)
+    return c
+
+
+@wp.func
+def cell_index(grid: CellGrid, c: wp.vec3i):
+    return (c[0] * grid.dims[1] + c[1]) * grid.dims[2] + c[2]
+
+
+@wp.kernel
+def clear_cells(cell_count: wp.array(dtype=wp.int32)):
+    cell_count[wp.tid()] = 0
+
+
+@wp.kernel
+def bin_spheres(
+    grid: CellGrid,
+    positions: wp.array(dtype=wp.vec3d),
+    # outputs
+    cell_count: wp.array(dtype=wp.int32),
+    cell_members: wp.array2d(dtype=wp.int32),
+    status_flags: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    cell = cell_index(grid, cell_of(grid, positions[i]))
+    slot = wp.atomic_add(cell_count, cell, 1)
+    if slot < cell_members.shape[1]:
+        cell_members[cell, slot] = i
+    else:
+        status_flags[FLAG_NEIGHBOUR_OVERFLOW] = 1
+
+
 @wp.kernel
 def build_neighbour_list(
-    grid: wp.uint64,
+    grid: CellGrid,
+    cell_count: wp.array(dtype=wp.int32),
+    cell_members: wp.array2d(dtype=wp.int32),
     positions: wp.array(dtype=wp.vec3d),
     radius: wp.array(dtype=float),
     skin: float,
-    search_radius: float,
     old_partner: wp.array2d(dtype=wp.int32),
     old_count: wp.array(dtype=wp.int32),
     old_spring: wp.array2d(dtype=wp.vec3),
@@ -294,30 +345,50 @@ def build_neighbour_list(
     status_flags: wp.array(dtype=wp.int32),
 ):
     """List every sphere whose surface is within `skin` of sphere i, carrying each existing
-    contact's tangential spring over from the old list (contact history survives rebuilds)."""
-    tid = wp.tid()
-    i = wp.hash_grid_point_id(grid, tid)
+    contact's tangential spring over from the old list (contact history survives rebuilds).
+
+    The list is sorted by partner index: atomics fill the cells in any order on a GPU, and a
+    fixed order of the force sum keeps runs reproducible bit for bit.
+    """
+    i = wp.tid()
     x = positions[i]
     r = radius[i]
     capacity = new_partner.shape[0]
+    cell_capacity = cell_members.shape[1]
+    home = cell_of(grid, x)
     count = int(0)
-    query = wp.hash_grid_query(grid, x, wp.float64(search_radius))
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
-        if j != i:
-            gap = wp.length(positions[j] - x) - wp.float64(r + radius[j])
-            if gap < wp.float64(skin):
-                if count < capacity:
-                    spring = wp.vec3(0.0)
-                    for k in range(old_count[i]):
-                        if old_partner[k, i] == j:
-                            spring = old_spring[k, i]
-                    new_partner[count, i] = j
-                    new_spring[count, i] = spring
-                count += 1
+    for dx in range(-1, 2):
+        for dy in range(-1, 2):
+            for dz in range(-1, 2):
+                c = home + wp.vec3i(dx, dy, dz)
+                if c[0] >= 0 and c[1] >= 0 and c[2] >= 0 and c[0] < grid.dims[0] and c[1] < grid.dims[1] and c[2] < grid.dims[2]:
+                    cell = cell_index(grid, c)
+                    for m in range(wp.min(cell_count[cell], cell_capacity)):
+                        j = cell_members[cell, m]
+                        if j != i:
+                            gap = wp.length(positions[j] - x) - wp.float64(r + radius[j])
+                            if gap < wp.float64(skin):
+                                if count < capacity:
+                                    new_partner[count, i] = j
+                                count += 1
     if count > capacity:
         status_flags[FLAG_NEIGHBOUR_OVERFLOW] = 1
         count = capacity
+    # insertion sort by partner index, then carry each contact's spring over
+    for a in range(1, count):
+        key = new_partner[a, i]
+        b = a - 1
+        while b >= 0 and new_partner[b, i] > key:
+            new_partner[b + 1, i] = new_partner[b, i]
+            b -= 1
+        new_partner[b + 1, i] = key
+    for a in range(count):
+        j = new_partner[a, i]
+        spring = wp.vec3(0.0)
+        for k in range(old_count[i]):
+            if old_partner[k, i] == j:
+                spring = old_spring[k, i]
+        new_spring[a, i] = spring
     new_count[i] = count
     position_at_build[i] = x
 
@@ -378,7 +449,7 @@ def brute_force_contact_count(
     # outputs
     partner_count: wp.array(dtype=wp.int32),
 ):
-    """All-pairs reference for the hash grid: spheres within `gap_limit` of sphere i (tests only)."""
+    """All-pairs reference for the cell grid: spheres within `gap_limit` of sphere i (tests only)."""
     i = wp.tid()
     x = positions[i]
     n = int(0)

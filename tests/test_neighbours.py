@@ -1,4 +1,4 @@
-"""The hash-grid Verlet list against brute force, and contact history across rebuilds."""
+"""The cell-grid Verlet list against brute force, and contact history across rebuilds."""
 
 import numpy as np
 import pytest
@@ -24,7 +24,7 @@ def listed_pairs(stepper):
 
 
 @pytest.mark.parametrize("solid_fraction, seed", [(0.55, 1), (0.64, 2)])
-def test_hash_grid_list_equals_brute_force(solid_fraction, seed, device):
+def test_cell_grid_list_equals_brute_force(solid_fraction, seed, device):
     """Every pair with surface gap < skin is listed, and nothing else, for polydisperse spheres
     (radii 0.7-1.3 r) at random dense packings; checked pair by pair against an all-pairs search
     on the host (float64) and against the device all-pairs kernel."""
@@ -75,7 +75,7 @@ def test_contact_history_survives_rebuild(device):
     slot = int(np.nonzero(stepper.state.neighbour_partner.numpy()[:, 0] == 1)[0][0])
     before = stepper.state.tangential_spring.numpy()[slot, 0].copy()
     assert np.linalg.norm(before) > 0.0
-    # reorder the list: a rebuild from a shuffled hash grid must still find the spring
+    # a rebuild writes a fresh list: the spring must be found again by partner id
     stepper.state.rebuild_flag.fill_(1)
     stepper.rebuild_neighbours()
     slot_after = int(np.nonzero(stepper.state.neighbour_partner.numpy()[:, 0] == 1)[0][0])

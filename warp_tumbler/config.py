@@ -127,7 +127,7 @@ class ContactConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class NeighboursConfig:
-    """[neighbours]: the Verlet list built from a hash grid and kept while no sphere has moved far."""
+    """[neighbours]: the Verlet list built from a uniform cell grid, kept while no sphere has moved far."""
 
     skin: float | None = param(None, unit="m", gt=0.0, doc="extra search distance; default 0.2 d")
     max_per_particle: int = param(24, ge=1, le=256, doc="neighbour slots per sphere (overflow stops the run)")

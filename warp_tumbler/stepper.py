@@ -2,8 +2,9 @@
 
 A block is `substeps` DEM substeps (even, for the ping-pong buffers). Every
 `neighbour_check_interval` substeps a conditional node rebuilds the Verlet list if some sphere
-has moved more than the rebuild distance; the rebuild (hash-grid build, list build, adopt) runs on
-the device, so a block never waits on the host. At the end of the block the step counter moves on.
+has moved more than the rebuild distance; the rebuild (bin into a uniform cell grid, build the
+list, adopt it) is four plain kernels on the device, so a block never waits on the host. At the
+end of the block the step counter moves on.
 
 On CUDA the block is captured once and replayed with wp.capture_launch; on the CPU the same
 capture works (Warp >= 1.13) and removes the Python launch cost.
@@ -20,9 +21,23 @@ from warp_tumbler.kernels import dem as dem_kernels
 from warp_tumbler.model import Model, State
 
 
-def hash_grid_dim(particle_count: int) -> int:
-    """Cells per axis of the hash table (cells wrap, so this sizes the table, not the domain)."""
-    return int(min(128, max(8, math.ceil(particle_count ** (1.0 / 3.0)))))
+def cell_grid(model: Model) -> dem_kernels.CellGrid:
+    """Cells of at least one search radius over the drum's bounding box, with a cell of margin."""
+    width = model.search_radius
+    lower = np.array([-model.drum.radius - width, -model.drum.radius - width, -width])
+    upper = np.array([model.drum.radius + width, model.drum.radius + width, model.drum.width + width])
+    grid = dem_kernels.CellGrid()
+    grid.origin = wp.vec3d(*lower)
+    grid.cell_width = width
+    grid.dims = wp.vec3i(*np.maximum(1, np.ceil((upper - lower) / width)).astype(int))
+    return grid
+
+
+def cell_capacity(model: Model) -> int:
+    """Spheres a cell can hold: centres at least ~1.9 r_min apart in a cube of one search radius."""
+    r_min = float(model.particle_radius.numpy().min())
+    per_axis = math.floor(model.search_radius / (1.9 * r_min)) + 1
+    return int(max(8, per_axis**3))
 
 
 class DEMStepper:
@@ -39,9 +54,11 @@ class DEMStepper:
         # in liquid the fluid solve carries gravity; the DEM then adds contact forces only
         self.gravity = wp.vec3(*(model.gravity if gravity is None else gravity))
         n, k = model.particle_count, model.max_neighbours
-        self.grid = wp.HashGrid(*(3 * [hash_grid_dim(n)]), device=self.device, dtype=wp.float64)
-        self.grid.reserve(n)  # capture needs the grid's buffers allocated beforehand
         self.search_radius = model.search_radius
+        self.cells = cell_grid(model)
+        cell_total = int(np.prod([self.cells.dims[a] for a in range(3)]))
+        self.cell_count = wp.zeros(cell_total, dtype=wp.int32, device=self.device)
+        self.cell_members = wp.zeros((cell_total, cell_capacity(model)), dtype=wp.int32, device=self.device)
         self.scratch_partner = wp.full((k, n), -1, dtype=wp.int32, device=self.device)
         self.scratch_count = wp.zeros(n, dtype=wp.int32, device=self.device)
         self.scratch_spring = wp.zeros((k, n), dtype=wp.vec3, device=self.device)
@@ -55,9 +72,12 @@ class DEMStepper:
     def rebuild_neighbours(self):
         """Build the Verlet list from the primary position buffer, keeping contact springs."""
         s, m = self.state, self.model
-        self.grid.build(s.position, self.search_radius)
+        wp.launch(dem_kernels.clear_cells, dim=self.cell_count.shape[0], device=self.device,
+                  outputs=[self.cell_count])
+        wp.launch(dem_kernels.bin_spheres, dim=m.particle_count, device=self.device,
+                  inputs=[self.cells, s.position], outputs=[self.cell_count, self.cell_members, s.status_flags])
         wp.launch(dem_kernels.build_neighbour_list, dim=m.particle_count, device=self.device,
-                  inputs=[self.grid.id, s.position, m.particle_radius, m.skin, self.search_radius,
+                  inputs=[self.cells, self.cell_count, self.cell_members, s.position, m.particle_radius, m.skin,
                           s.neighbour_partner, s.neighbour_count, s.tangential_spring],
                   outputs=[self.scratch_partner, self.scratch_count, self.scratch_spring,
                            s.position_at_build, s.status_flags])
