@@ -66,4 +66,6 @@ def test_default_output_names_are_fresh(tmp_path, monkeypatch, device):
     monkeypatch.setenv("WARP_TUMBLER_RUNS", str(tmp_path))
     for _ in range(2):
         assert main(["simulate", "test_tiny", "--device", device, "--duration", "0.02", "--quiet"]) == 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["test_tiny-1.h5", "test_tiny.h5"]
+    # each run file gets its XDMF (docs/VIEWER.md) under the same fresh name
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["test_tiny-1.h5", "test_tiny-1.xdmf", "test_tiny.h5",
+                                                          "test_tiny.xdmf"]

@@ -18,6 +18,7 @@ from warp_tumbler.errors import UserError
 COMMAND_MODULES = [
     "warp_tumbler.simulate",
     "warp_tumbler.analysis",
+    "warp_tumbler.view",
 ]
 
 

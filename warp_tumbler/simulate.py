@@ -21,6 +21,9 @@ def add_cli(sub):
     p.add_argument("--duration", type=float, default=None, help="simulated time after spin-up starts [s]")
     p.add_argument("--no-graph", action="store_true", help="launch kernels one by one (debugging)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    from warp_tumbler.viz.target import add_rerun_options  # argparse only: rerun is imported when asked for
+
+    add_rerun_options(p)
     p.set_defaults(func=run_simulate)
 
 
@@ -47,6 +50,13 @@ def run_simulate(args: argparse.Namespace) -> int:
 
     if args.duration is not None and not args.duration > 0.0:
         raise UserError(f"--duration {args.duration}: must be > 0 s")
+    from warp_tumbler.viz.target import check_recording_path, log_every_from, parse_rerun_target
+
+    rerun_target = parse_rerun_target(args.rerun)
+    log_every = log_every_from(args, rerun_target)
+    check_recording_path(rerun_target, overwrite=args.overwrite)
+    if rerun_target is not None:
+        from warp_tumbler.viz.rerun_logger import RunLogger, scene_from_simulation  # UserError if rerun-sdk is missing
     overrides = {"run.duration": args.duration} if args.duration is not None else {}
     cfg = load_config(args.config, overrides)  # validated after the override
     device = pick_device(args.device)
@@ -63,6 +73,9 @@ def run_simulate(args: argparse.Namespace) -> int:
     # everything that can refuse the scene (fill, step limits) runs before the file is created
     sim = Simulation(cfg, device=device, use_graph=not args.no_graph)
     plan = sim.plan
+    # before the run file exists: a viewer that cannot be reached leaves nothing behind
+    logger = None if rerun_target is None else RunLogger.open(rerun_target, scene_from_simulation(sim),
+                                                              log_every=log_every)
     try:
         writer = RunWriter(out, overwrite=args.overwrite)
     except OSError as e:
@@ -97,7 +110,12 @@ def run_simulate(args: argparse.Namespace) -> int:
         writer.write_attrs("fill", {"settled": fill.settled, "settle_time": fill.settle_time,
                                     "rms_speed": fill.rms_speed, "seed": fill.seed})
         writer.start_snapshots(sim.snapshot_fields())
-        sim.run(on_snapshot=writer.write_snapshot, progress=progress)
+        on_snapshot = writer.write_snapshot
+        if logger is not None:
+            def on_snapshot(snapshot):
+                writer.write_snapshot(snapshot)  # the file first: logging never costs a snapshot
+                logger.on_snapshot(snapshot)
+        sim.run(on_snapshot=on_snapshot, progress=progress)
         status = "complete"
     except SimulationError as e:
         status = f"failed: {e}"
@@ -109,8 +127,27 @@ def run_simulate(args: argparse.Namespace) -> int:
     finally:
         wall = time.perf_counter() - start
         writer.close(status=status, wall_time=wall, substeps=sim.substeps_done)
+        if logger is not None:
+            logger.close()
+        write_xdmf_beside(out, writer.snapshot_count)
     if not args.quiet:
         rate = sim.substeps_done / wall
         print(f"warp-tumbler: done in {wall:.1f} s wall, {sim.substeps_done} substeps ({rate:.3g}/s), "
               f"{writer.snapshot_count} snapshots in {out}", file=sys.stderr)
+        if logger is not None:
+            print(f"warp-tumbler: Rerun: {logger.logged_count} snapshots logged in {logger.log_seconds:.2f} s "
+                  f"({100.0 * logger.log_seconds / wall:.1f}% of the wall time), {rerun_target.describe()}",
+                  file=sys.stderr)
     return 0
+
+
+def write_xdmf_beside(out: Path, snapshot_count: int) -> None:
+    """RUN.xdmf beside the run file for ParaView; a failure is a warning (the run file is what counts)."""
+    from warp_tumbler.xdmf import XdmfError, write_xdmf
+
+    if snapshot_count == 0:
+        return
+    try:
+        write_xdmf(out)
+    except (XdmfError, OSError) as e:
+        print(f"warp-tumbler: warning: no XDMF file written beside {out} ({e})", file=sys.stderr)
