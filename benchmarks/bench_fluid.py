@@ -5,9 +5,13 @@ error for the manufactured no-slip flow of the tests (a resolution sweep).
     python benchmarks/bench_fluid.py mms  --device cuda:0 --out results.jsonl
 
 seed: the seed drum's box (152 x 152 x 37), oil with the bed's density (bench_pressure.bed_density),
-gravity, both end plates at 5 rpm, dt = 1 ms; a step = check_stability + advance_momentum + project,
-two steps (ping-pong states) captured as one CUDA graph and replayed. Reported per step: wall time,
-pressure iterations (device counters), and the time of each phase (advance alone, project alone).
+both end plates at 5 rpm, dt = 1 ms, and no gravity: without the particle forcing of the coupled
+solver the "spheres" are only dense liquid, which under gravity free-falls past the explicit limits
+within ~50 steps; the end plates alone drive a flow of the drum's speed (Omega R = 0.047 m/s). A
+step = check_stability + advance_momentum + project, two steps (ping-pong states) captured as one
+CUDA graph and replayed. Reported per step: wall time, pressure iterations (device counters), the
+time of the advance and check phases alone, and the explicit limits (a violation is reported, not
+raised).
 
 mms: tests/fluid_helpers.py's forced flow in the unit box (variable rho and mu, every wall no-slip),
 AB2 with dt proportional to h, to t = 0.04 s: max velocity error against the exact solution, and the
@@ -72,7 +76,8 @@ def bench_seed(args):
     cases = [("multigrid", True, "euler"), ("multigrid", False, "euler"), ("multigrid", True, "ab2"),
              ("jacobi", True, "euler"), ("jacobi", False, "euler")]
     for method, warm, scheme in cases:
-        model = FluidModel(grid=grid, time_scheme=scheme, pressure=PressureOptions(method=method, tolerance=args.tolerance, warm_start=warm))
+        model = FluidModel(grid=grid, gravity=(0.0, 0.0, 0.0), time_scheme=scheme,
+                           pressure=PressureOptions(method=method, tolerance=args.tolerance, warm_start=warm))
         solver = FluidSolver(model, device=device)
         solver.set_wall_angular_velocity(bottom=omega, top=omega)
         a, b = (solver.state(density=rho, viscosity=bp.OIL_VISCOSITY) for _ in range(2))
@@ -93,13 +98,13 @@ def bench_seed(args):
         advance_s = timed(device, advance, args.repeats)
         check = replay(device, lambda: solver.check_stability(state=a, dt=bp.DT))
         check_s = timed(device, check, args.repeats)
-        report = solver.raise_if_unstable()
+        report = solver.stability()
         emit(dict(bench="fluid_seed_step", device=f"{device} ({device.name})", grid=list(grid.shape), method=method, warm_start=warm,
                   scheme=scheme, tolerance=args.tolerance, ms_per_step=1e3 * per_step, advance_ms=1e3 * advance_s, check_ms=1e3 * check_s,
                   project_ms=1e3 * (per_step - advance_s - check_s), iterations_per_solve=iterations,
                   relative_residual=after.relative_residual, unconverged=after.unconverged_solves, restarts=after.restarts,
                   steps_timed=2 * (args.repeats + 1), warm_steps=args.warm_steps, dt=bp.DT, dt_max=report.dt_max,
-                  sim_s_per_wall_s=bp.DT / per_step), args.out)
+                  worst_dt_ratio=report.worst_ratio, violations=report.violations, sim_s_per_wall_s=bp.DT / per_step), args.out)
 
 
 def bench_mms(args):

@@ -3,6 +3,7 @@ tolerance sweep (solve time against the error it leaves).
 
     python benchmarks/bench_pressure.py solves --device cuda:0 --out results.jsonl
     python benchmarks/bench_pressure.py sweep  --device cuda:0 --out results.jsonl
+    python benchmarks/bench_pressure.py profile --device cuda:0   (GPU time per kernel of one solve)
     python benchmarks/bench_pressure.py floor                     (prints the floor, no device)
 
 The problem: the seed drum's bounding box at d/h ~ 10 (FluidGrid.for_drum, 152 x 152 x 37 cells),
@@ -190,7 +191,7 @@ def floor_estimate(grid: FluidGrid, levels: list) -> dict:
     # 20 B), residual (x, b, 3 beta -> r) 24 B, restriction (r) 4 B, prolongation (x r/w) 8 B
     level_bytes = 4 * 24 - 4 + 24 + 4 + 8
     mg_bytes = cg_bytes * cells + sum(level_bytes * (s[0] * s[1] * s[2]) for s in levels)
-    mg_nodes = 6 + 6 * (len(levels) - 1) + 2 + 1 + 2 * 4  # CG kernels, per-level kernels, coarsest
+    mg_nodes = 6 + 6 * (len(levels) - 1) + 1  # CG kernels, per-level kernels, the one-thread coarsest solve
     return dict(
         cells=cells,
         jacobi_bytes_per_iteration=jacobi_bytes,
@@ -266,9 +267,37 @@ def bench_sweep(args):
                       max_velocity_error=projection_error(phi, phi_ref, beta, h), reference_true_residual=ref_true, **result), args.out)
 
 
+def bench_profile(args):
+    """GPU time per kernel (CUDA activity timing) of one eager solve of the running problem, cold,
+    per method, beside the captured graph's time for the same solve."""
+    device = wp.get_device(args.device)
+    grid = seed_grid(args.cells_across_width)
+    sample = sample_problems(grid, device)
+    problem = sample["problems"]["running"]
+    for method in ("jacobi", "multigrid"):
+        timed = TimedSolve(grid, sample["rho"], problem["rhs"], problem["warm"], method=method, tolerance=args.tolerance,
+                           warm_start=False, device=device)
+        graph = timed.measure(args.repeats)
+        timed._run()
+        wp.synchronize_device(device)
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+        timed._run()
+        results = wp.timing_end()
+        kernels = {}
+        for r in results:
+            name = r.name.removeprefix("forward kernel ").rsplit("_", 1)[0]
+            count, ms = kernels.get(name, (0, 0.0))
+            kernels[name] = (count + 1, ms + r.elapsed)
+        total = sum(ms for _, ms in kernels.values())
+        emit(dict(bench="pressure_profile", device=f"{device} ({device.name})", grid=list(grid.shape), method=method,
+                  iterations=timed.solver.stats().iterations, graph_ms_per_solve=graph["ms_per_solve"], kernel_ms_sum=total,
+                  kernel_launches=sum(c for c, _ in kernels.values()),
+                  kernels={k: [c, round(ms, 4)] for k, (c, ms) in sorted(kernels.items(), key=lambda kv: -kv[1][1])}), args.out)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=("solves", "sweep", "floor"))
+    parser.add_argument("what", choices=("solves", "sweep", "profile", "floor"))
     parser.add_argument("--device", default=None)
     parser.add_argument("--cells-across-width", type=int, default=37, help="nz; 37 gives the seed's 152 x 152 x 37 (d/h = 10.1)")
     parser.add_argument("--tolerance", type=float, default=1e-6)
@@ -285,6 +314,8 @@ def main(argv=None):
         print(json.dumps(floor_estimate(grid, PressureSolver(grid, device="cpu").level_shapes), indent=1))
     elif args.what == "solves":
         bench_solves(args)
+    elif args.what == "profile":
+        bench_profile(args)
     else:
         bench_sweep(args)
 

@@ -322,27 +322,26 @@ BIG = wp.constant(3.0e38)
 
 
 @wp.kernel
-def stability_extrema(n: wp.vec3i, u: Array3, v: Array3, w: Array3, rho: Array3, mu: Array3, extrema: wp.array(dtype=wp.float32)):
-    """Block-reduced speed, density and viscosity extrema over all cells (launched tiled)."""
+def stability_extrema(stride: int, n: wp.vec3i, u: Array3, v: Array3, w: Array3, rho: Array3, mu: Array3, extrema: wp.array(dtype=wp.float32)):
+    """Block-reduced speed, density and viscosity extrema over all cells (launched tiled, grid stride)."""
     block, lane = wp.tid()
-    index = block * wp.block_dim() + lane
     speed_sum = float(0.0)
     speed_sq = float(0.0)
     rho_min = BIG
     mu_max = float(0.0)
     nu_min = BIG
-    if index < n[0] * n[1] * n[2]:
+    for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
         i = index // (n[1] * n[2])
         j = (index // n[2]) % n[1]
         k = index % n[2]
         su = wp.max(wp.abs(u[i, j, k]), wp.abs(u[i + 1, j, k]))
         sv = wp.max(wp.abs(v[i, j, k]), wp.abs(v[i, j + 1, k]))
         sw = wp.max(wp.abs(w[i, j, k]), wp.abs(w[i, j, k + 1]))
-        speed_sum = su + sv + sw
-        speed_sq = su * su + sv * sv + sw * sw
-        rho_min = rho[i, j, k]
-        mu_max = mu[i, j, k]
-        nu_min = mu[i, j, k] / rho[i, j, k]
+        speed_sum = wp.max(speed_sum, su + sv + sw)
+        speed_sq = wp.max(speed_sq, su * su + sv * sv + sw * sw)
+        rho_min = wp.min(rho_min, rho[i, j, k])
+        mu_max = wp.max(mu_max, mu[i, j, k])
+        nu_min = wp.min(nu_min, mu[i, j, k] / rho[i, j, k])
     speed_sum = wp.tile_max(wp.tile(speed_sum))[0]
     speed_sq = wp.tile_max(wp.tile(speed_sq))[0]
     rho_min = wp.tile_min(wp.tile(rho_min))[0]

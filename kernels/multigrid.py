@@ -15,8 +15,8 @@ Transfers. P: cell-centred trilinear interpolation (weights 3/4, 1/4 per axis; t
 is mirrored at walls, so P reproduces constants); R = P^T / 8 (full weighting). With R a multiple
 of P^T, and the smoother applied in reverse order after the coarse correction (red-black
 Gauss-Seidel: red then black before, black then red after; the coarsest level does an odd,
-palindromic red-black-...-red sequence), the V-cycle is a symmetric operator: a valid CG
-preconditioner. Every level solves for a correction from zero, so the first red sweep is fused
+palindromic red-black-...-red sequence, in one thread), the V-cycle is a symmetric operator: a
+valid CG preconditioner. Every level solves for a correction from zero, so the first red sweep is fused
 with zeroing ("from_zero").
 """
 
@@ -123,6 +123,18 @@ def prolongation_weight(i: int, coarse: int, coarse_count: int) -> float:
     return weight
 
 
+@wp.func
+def restriction_weights(coarse: int, fine_count: int, coarse_count: int) -> wp.vec4:
+    """Weights of fine cells 2 coarse - 1 .. 2 coarse + 2 in coarse cell ``coarse`` along one axis
+    (the column of the 1D prolongation; 0 outside the array)."""
+    weights = wp.vec4(0.0)
+    for a in range(4):
+        i = 2 * coarse - 1 + a
+        if i >= 0 and i < fine_count:
+            weights[a] = prolongation_weight(i, coarse, coarse_count)
+    return weights
+
+
 @wp.kernel
 def restrict_residual(remove_mean: int, scalars: wp.array(dtype=wp.float64), r_fine: Array3, b_coarse: Array3):
     """b_coarse = R (r_fine - m) with R = P^T / 8: a 4x4x4 gather over fine cells 2I-1 .. 2I+2.
@@ -133,21 +145,17 @@ def restrict_residual(remove_mean: int, scalars: wp.array(dtype=wp.float64), r_f
     m = float(0.0)
     if remove_mean != 0:
         m = float(scalars[S_MEAN_R])
-    nf = wp.vec3i(r_fine.shape[0], r_fine.shape[1], r_fine.shape[2])
-    nc = wp.vec3i(b_coarse.shape[0], b_coarse.shape[1], b_coarse.shape[2])
+    wi = restriction_weights(I, r_fine.shape[0], b_coarse.shape[0])
+    wj = restriction_weights(J, r_fine.shape[1], b_coarse.shape[1])
+    wk = restriction_weights(K, r_fine.shape[2], b_coarse.shape[2])
     s = float(0.0)
     for a in range(4):
-        i = 2 * I - 1 + a
-        if i >= 0 and i < nf[0]:
-            wi = prolongation_weight(i, I, nc[0])
+        if wi[a] > 0.0:
             for b in range(4):
-                j = 2 * J - 1 + b
-                if j >= 0 and j < nf[1]:
-                    wij = wi * prolongation_weight(j, J, nc[1])
+                if wj[b] > 0.0:
                     for c in range(4):
-                        k = 2 * K - 1 + c
-                        if k >= 0 and k < nf[2]:
-                            s += wij * prolongation_weight(k, K, nc[2]) * (r_fine[i, j, k] - m)
+                        if wk[c] > 0.0:
+                            s += wi[a] * wj[b] * wk[c] * (r_fine[2 * I - 1 + a, 2 * J - 1 + b, 2 * K - 1 + c] - m)
     b_coarse[I, J, K] = 0.125 * s
 
 
@@ -168,12 +176,9 @@ def prolong_add(x_coarse: Array3, x_fine: Array3):
     x_fine[i, j, k] = x_fine[i, j, k] + s
 
 
-@wp.kernel
-def remove_mean_serial(a: Array3):
-    """One thread: a -= mean(a) on a tiny (coarsest-level) array. Applied to the coarsest
-    right-hand side and solution, it makes the coarsest solve Pi G Pi (Pi the projection off the
-    constants): consistent, so float32 round-off in the mean of r is not amplified by the sweeps
-    (the coarsest diagonal is 4^-L times the fine one), and still symmetric."""
+@wp.func
+def remove_mean(a: Array3):
+    """a -= mean(a), serially (one thread; the coarsest level is a few cells)."""
     total = float(0.0)
     for i in range(a.shape[0]):
         for j in range(a.shape[1]):
@@ -184,3 +189,37 @@ def remove_mean_serial(a: Array3):
         for j in range(a.shape[1]):
             for k in range(a.shape[2]):
                 a[i, j, k] = a[i, j, k] - mean
+
+
+@wp.func
+def half_sweep_serial(color: int, from_zero: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x: Array3):
+    """smooth_red_black's update over the whole (tiny) array in one thread."""
+    for i in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            for k in range(x.shape[2]):
+                if (i + j + k) % 2 == color:
+                    sd = neighbour_sum_and_diagonal(x, beta_x, beta_y, beta_z, i, j, k)
+                    value = float(0.0)
+                    if sd[1] > 0.0:
+                        if from_zero != 0:
+                            value = b[i, j, k] / sd[1]
+                        else:
+                            value = (b[i, j, k] + sd[0]) / sd[1]
+                    x[i, j, k] = value
+                elif from_zero != 0:
+                    x[i, j, k] = 0.0
+
+
+@wp.kernel
+def solve_coarsest(pairs: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x: Array3):
+    """One thread, the whole coarsest solve as one graph node (as separate launches it was
+    2 pairs + 3 nodes, and a small node costs ~2.4 us inside a graph on the H100): x = Pi G Pi b with Pi the projection off the constants and G the palindromic
+    red-black sequence red (from zero), then ``pairs`` x (black, red). Pi on both sides makes the
+    solve consistent, so float32 round-off in the mean of r is not amplified (the coarsest diagonal
+    is 4^-L times the fine one), and keeps it symmetric."""
+    remove_mean(b)
+    half_sweep_serial(0, 1, beta_x, beta_y, beta_z, b, x)
+    for _ in range(pairs):
+        half_sweep_serial(1, 0, beta_x, beta_y, beta_z, b, x)
+        half_sweep_serial(0, 0, beta_x, beta_y, beta_z, b, x)
+    remove_mean(x)

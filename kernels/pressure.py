@@ -27,7 +27,8 @@ CG layout (one solve; all scalars live on the device, so the loop runs under wp.
     loop body:     [z = M r (multigrid) ; dot_rz]  update_direction  apply_operator_dot
                    update_solution  replace_residual  iterate_scalars
 The Jacobi preconditioner is fused: z = r / diag is formed inside update_direction and the next
-r.z inside update_solution, so Jacobi-PCG costs four kernels per iteration.
+r.z inside update_solution, so Jacobi-PCG costs three full-grid kernels per iteration (plus the
+mostly idle replace_residual and the one-thread iterate_scalars).
 
 Flexible (Polak-Ribiere) CG: beta = (r_{k+1}.z_{k+1} - r_{k+1}.z_k) / (r_k.z_k). For an exactly
 symmetric fixed M it equals the usual r_{k+1}.z_{k+1} / r_k.z_k (r_{k+1}.z_k = 0), but it stays
@@ -141,7 +142,9 @@ def cell_of(index: int, n: wp.vec3i) -> wp.vec3i:
 
 @wp.func
 def block_sum(value: wp.float64) -> wp.float64:
-    """Sum of ``value`` over the threads of the block (float64 tile reduction)."""
+    """Sum of ``value`` over the threads of the block (float64 tile reduction). The reducing kernels
+    are launched with a few blocks per SM and loop over cells with a grid stride, so each block
+    reduces and issues its float64 atomics once, not once per 256 cells."""
     return wp.tile_sum(wp.tile(value))[0]
 
 
@@ -188,14 +191,13 @@ def inverse_diagonal(beta_x: Array3, beta_y: Array3, beta_z: Array3, diag_inv: A
 
 
 @wp.kernel
-def sum_cells(n: wp.vec3i, a: Array3, scalars: wp.array(dtype=wp.float64), slot: int):
+def sum_cells(stride: int, n: wp.vec3i, a: Array3, scalars: wp.array(dtype=wp.float64), slot: int):
     """scalars[slot] += sum of a over all cells (launched tiled)."""
     block, lane = wp.tid()
-    index = block * wp.block_dim() + lane
     value = wp.float64(0.0)
-    if index < n[0] * n[1] * n[2]:
+    for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
         c = cell_of(index, n)
-        value = wp.float64(a[c[0], c[1], c[2]])
+        value += wp.float64(a[c[0], c[1], c[2]])
     total = block_sum(value)
     if lane == 0:
         wp.atomic_add(scalars, slot, total)
@@ -203,6 +205,7 @@ def sum_cells(n: wp.vec3i, a: Array3, scalars: wp.array(dtype=wp.float64), slot:
 
 @wp.kernel
 def begin_solve(
+    stride: int,
     n: wp.vec3i,
     warm_start: int,
     beta_x: Array3,
@@ -216,21 +219,21 @@ def begin_solve(
     """b -= mean(b) (projects b onto the range of A); |b|^2; for a warm start q = A x0 and the
     dots x0.b, x0.A x0 that scale it. Launched tiled."""
     block, lane = wp.tid()
-    index = block * wp.block_dim() + lane
     count = n[0] * n[1] * n[2]
+    mean = float(scalars[S_SUM_B] / wp.float64(count))
     bb = wp.float64(0.0)
     xb = wp.float64(0.0)
     xax = wp.float64(0.0)
-    if index < count:
+    for index in range(block * wp.block_dim() + lane, count, stride):
         c = cell_of(index, n)
-        bc = b[c[0], c[1], c[2]] - float(scalars[S_SUM_B] / wp.float64(count))
+        bc = b[c[0], c[1], c[2]] - mean
         b[c[0], c[1], c[2]] = bc
-        bb = wp.float64(bc) * wp.float64(bc)
+        bb += wp.float64(bc) * wp.float64(bc)
         if warm_start != 0:
             ax = apply_poisson(x0, beta_x, beta_y, beta_z, c[0], c[1], c[2])
             q[c[0], c[1], c[2]] = float(ax)
-            xb = x0[c[0], c[1], c[2]] * wp.float64(bc)
-            xax = x0[c[0], c[1], c[2]] * ax
+            xb += x0[c[0], c[1], c[2]] * wp.float64(bc)
+            xax += x0[c[0], c[1], c[2]] * ax
     bb = block_sum(bb)
     xb = block_sum(xb)
     xax = block_sum(xax)
@@ -242,6 +245,7 @@ def begin_solve(
 
 @wp.kernel
 def start_solve(
+    stride: int,
     n: wp.vec3i,
     warm_start: int,
     jacobi: int,
@@ -259,27 +263,27 @@ def start_solve(
     r = b - s A x0; accumulates r.r, sum r, sum x (and r.z for Jacobi). ``x`` may alias ``x0``.
     Launched tiled."""
     block, lane = wp.tid()
-    index = block * wp.block_dim() + lane
     rr = wp.float64(0.0)
     rz = wp.float64(0.0)
     rsum = wp.float64(0.0)
     xsum = wp.float64(0.0)
-    if index < n[0] * n[1] * n[2]:
+    s = wp.float64(0.0)
+    if warm_start != 0 and scalars[S_XAX] > wp.float64(0.0):
+        s = scalars[S_XB] / scalars[S_XAX]
+    for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
         c = cell_of(index, n)
-        s = wp.float64(0.0)
-        if warm_start != 0 and scalars[S_XAX] > wp.float64(0.0):
-            s = scalars[S_XB] / scalars[S_XAX]
         rc = b[c[0], c[1], c[2]]
         if s != wp.float64(0.0):
             rc = float(wp.float64(rc) - s * wp.float64(q[c[0], c[1], c[2]]))
         xc = s * x0[c[0], c[1], c[2]]
         x[c[0], c[1], c[2]] = xc
         r[c[0], c[1], c[2]] = rc
-        rr = wp.float64(rc) * wp.float64(rc)
-        rsum = wp.float64(rc)
-        xsum = xc
+        rr2 = wp.float64(rc) * wp.float64(rc)
+        rr += rr2
+        rsum += wp.float64(rc)
+        xsum += xc
         if jacobi != 0:
-            rz = rr * wp.float64(diag_inv[c[0], c[1], c[2]])
+            rz += rr2 * wp.float64(diag_inv[c[0], c[1], c[2]])
     rr = block_sum(rr)
     rz = block_sum(rz)
     rsum = block_sum(rsum)
@@ -344,14 +348,13 @@ def init_scalars(
 
 
 @wp.kernel
-def dot_rz(n: wp.vec3i, r: Array3, z: Array3, scalars: wp.array(dtype=wp.float64)):
+def dot_rz(stride: int, n: wp.vec3i, r: Array3, z: Array3, scalars: wp.array(dtype=wp.float64)):
     """scalars[S_RZ] += r.z (multigrid-preconditioned CG). Launched tiled."""
     block, lane = wp.tid()
-    index = block * wp.block_dim() + lane
     value = wp.float64(0.0)
-    if index < n[0] * n[1] * n[2]:
+    for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
         c = cell_of(index, n)
-        value = wp.float64(r[c[0], c[1], c[2]]) * wp.float64(z[c[0], c[1], c[2]])
+        value += wp.float64(r[c[0], c[1], c[2]]) * wp.float64(z[c[0], c[1], c[2]])
     total = block_sum(value)
     if lane == 0:
         wp.atomic_add(scalars, S_RZ, total)
@@ -375,17 +378,16 @@ def update_direction(jacobi: int, r: Array3, z: Array3, diag_inv: Array3, scalar
 
 @wp.kernel
 def apply_operator_dot(
-    n: wp.vec3i, beta_x: Array3, beta_y: Array3, beta_z: Array3, p: Array3, scalars: wp.array(dtype=wp.float64), q: Array3
+    stride: int, n: wp.vec3i, beta_x: Array3, beta_y: Array3, beta_z: Array3, p: Array3, scalars: wp.array(dtype=wp.float64), q: Array3
 ):
     """q = A p and scalars[S_PQ] += p.q. Launched tiled."""
     block, lane = wp.tid()
-    index = block * wp.block_dim() + lane
     value = wp.float64(0.0)
-    if index < n[0] * n[1] * n[2]:
+    for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
         c = cell_of(index, n)
         qc = apply_poisson(p, beta_x, beta_y, beta_z, c[0], c[1], c[2])
         q[c[0], c[1], c[2]] = float(qc)
-        value = wp.float64(p[c[0], c[1], c[2]]) * qc
+        value += wp.float64(p[c[0], c[1], c[2]]) * qc
     total = block_sum(value)
     if lane == 0:
         wp.atomic_add(scalars, S_PQ, total)
@@ -393,6 +395,7 @@ def apply_operator_dot(
 
 @wp.kernel
 def update_solution(
+    stride: int,
     n: wp.vec3i,
     jacobi: int,
     p: Array3,
@@ -406,30 +409,31 @@ def update_solution(
     """alpha = r.z / p.Ap; x += alpha p; r -= alpha q; accumulates r.r, r_new.z_old (flexible CG),
     sum r, sum x and, for Jacobi, the next r.z. ``z`` is the multigrid z (unused for Jacobi). Launched tiled."""
     block, lane = wp.tid()
-    index = block * wp.block_dim() + lane
     rr = wp.float64(0.0)
     rz = wp.float64(0.0)
     rz_cross = wp.float64(0.0)
     rsum = wp.float64(0.0)
     xsum = wp.float64(0.0)
-    if index < n[0] * n[1] * n[2]:
+    alpha = wp.float64(0.0)
+    if scalars[S_PQ] > wp.float64(0.0):
+        alpha = scalars[S_RZ] / scalars[S_PQ]
+    for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
         c = cell_of(index, n)
-        alpha = wp.float64(0.0)
-        if scalars[S_PQ] > wp.float64(0.0):
-            alpha = scalars[S_RZ] / scalars[S_PQ]
-        xsum = x[c[0], c[1], c[2]] + alpha * wp.float64(p[c[0], c[1], c[2]])
-        x[c[0], c[1], c[2]] = xsum
+        xc = x[c[0], c[1], c[2]] + alpha * wp.float64(p[c[0], c[1], c[2]])
+        x[c[0], c[1], c[2]] = xc
+        xsum += xc
         r_old = r[c[0], c[1], c[2]]
         rc = r_old - float(alpha) * q[c[0], c[1], c[2]]
         r[c[0], c[1], c[2]] = rc
-        rr = wp.float64(rc) * wp.float64(rc)
-        rsum = wp.float64(rc)
+        rr2 = wp.float64(rc) * wp.float64(rc)
+        rr += rr2
+        rsum += wp.float64(rc)
         if jacobi != 0:
             dinv = wp.float64(diag_inv[c[0], c[1], c[2]])
-            rz = rr * dinv
-            rz_cross = wp.float64(rc) * wp.float64(r_old) * dinv
+            rz += rr2 * dinv
+            rz_cross += wp.float64(rc) * wp.float64(r_old) * dinv
         else:
-            rz_cross = wp.float64(rc) * wp.float64(z[c[0], c[1], c[2]])
+            rz_cross += wp.float64(rc) * wp.float64(z[c[0], c[1], c[2]])
     rr = block_sum(rr)
     rz = block_sum(rz)
     rz_cross = block_sum(rz_cross)
@@ -445,6 +449,7 @@ def update_solution(
 
 @wp.kernel
 def replace_residual(
+    stride: int,
     n: wp.vec3i,
     jacobi: int,
     tolerance_sq: wp.float64,
@@ -462,16 +467,15 @@ def replace_residual(
     if scalars[S_RR] > tolerance_sq * scalars[S_BB]:
         return
     block, lane = wp.tid()
-    index = block * wp.block_dim() + lane
     rr = wp.float64(0.0)
     rz = wp.float64(0.0)
-    if index < n[0] * n[1] * n[2]:
+    for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
         c = cell_of(index, n)
         rc = wp.float64(b[c[0], c[1], c[2]]) - apply_poisson(x, beta_x, beta_y, beta_z, c[0], c[1], c[2])
         r[c[0], c[1], c[2]] = float(rc)
-        rr = rc * rc
+        rr += rc * rc
         if jacobi != 0:
-            rz = rr * wp.float64(diag_inv[c[0], c[1], c[2]])
+            rz += rc * rc * wp.float64(diag_inv[c[0], c[1], c[2]])
     rr = block_sum(rr)
     rz = block_sum(rz)
     if lane == 0:

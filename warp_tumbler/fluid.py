@@ -46,6 +46,8 @@ TIME_SCHEMES = ("euler", "ab2")
 PRESSURE_METHODS = ("multigrid", "jacobi")
 
 _CUDA_BLOCK = 256  # threads per block of the tiled (reducing) kernels on CUDA; the CPU runs 1
+_BLOCKS_PER_SM = 8  # 8 x 256 threads fill an H100 SM (2048 resident threads)
+_CPU_BLOCKS = 4096  # on the CPU too the grid-stride loop runs (several cells per thread)
 
 
 # --- grid ------------------------------------------------------------------------------------
@@ -168,7 +170,7 @@ class PressureOptions:
     """Multigrid: red-black sweep pairs on the coarsest level (after the first red half sweep)."""
     coarsest_cells_per_axis: int = 2
     """Multigrid: coarsen until no axis has more cells than this (the coarsest level is solved by a
-    single thread's mean removal plus the sweeps above, so keep it tiny)."""
+    single thread, mean removal plus the sweeps above, so keep it tiny)."""
 
     def __post_init__(self):
         if self.method not in PRESSURE_METHODS:
@@ -263,9 +265,14 @@ class _Level:
 
 
 def _launch_tiled(kernel, cell_count: int, inputs: list, device) -> None:
-    """Launch a reducing kernel over ``cell_count`` cells, one tile per block."""
-    block = _CUDA_BLOCK if device.is_cuda else 1
-    wp.launch_tiled(kernel, dim=[(cell_count + block - 1) // block], inputs=inputs, block_dim=block, device=device)
+    """Launch a reducing kernel over ``cell_count`` cells: at most _BLOCKS_PER_SM blocks per SM (CUDA)
+    or _CPU_BLOCKS one-thread blocks, each looping over cells with a grid stride (the kernel's
+    first argument) and reducing once."""
+    if device.is_cuda:
+        block, blocks = _CUDA_BLOCK, min((cell_count + _CUDA_BLOCK - 1) // _CUDA_BLOCK, _BLOCKS_PER_SM * device.sm_count)
+    else:
+        block, blocks = 1, min(cell_count, _CPU_BLOCKS)
+    wp.launch_tiled(kernel, dim=[blocks], inputs=[block * blocks, *inputs], block_dim=block, device=device)
 
 
 class PressureSolver:
@@ -352,12 +359,7 @@ class PressureSolver:
             wp.launch(mgk.residual, dim=fine.shape, inputs=[*fine.beta, fine.b, fine.x, fine.r], device=self.device)
             wp.launch(mgk.restrict_residual, dim=coarse.shape, inputs=[int(index == 0), self._scalars, fine.r, coarse.b], device=self.device)
         coarsest = levels[-1]
-        wp.launch(mgk.remove_mean_serial, dim=1, inputs=[coarsest.b], device=self.device)
-        self._smooth(coarsest, 0, from_zero=True)
-        for _ in range(self.options.coarsest_sweeps):
-            self._smooth(coarsest, 1, from_zero=False)
-            self._smooth(coarsest, 0, from_zero=False)
-        wp.launch(mgk.remove_mean_serial, dim=1, inputs=[coarsest.x], device=self.device)
+        wp.launch(mgk.solve_coarsest, dim=1, inputs=[self.options.coarsest_sweeps, *coarsest.beta, coarsest.b, coarsest.x], device=self.device)
         for fine, coarse in reversed(list(zip(levels[:-1], levels[1:]))):
             wp.launch(mgk.prolong_add, dim=fine.shape, inputs=[coarse.x, fine.x], device=self.device)
             for _ in range(sweeps):
