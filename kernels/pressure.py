@@ -42,7 +42,9 @@ Residual replacement: the recursive r drifts from b - A x by float32 round-off o
 ~eps times the largest |r| seen; that is negligible for the oil case but made the true residual 13x
 the recursive one at a density ratio of 1000. So when the recursion reports convergence,
 replace_residual overwrites r with the true residual b - A x (from the float64 x) and its norm
-decides: stop, or restart CG from it (beta = 0). It is launched every iteration and returns at once
+decides: stop, or continue from it (residual replacement, van der Vorst & Ye 2000: the recurrences
+go on with the replaced r; restarting with beta = 0 instead cost Jacobi-PCG 21 restarts and +7%
+iterations on the seed's first-step solve). It is launched every iteration and returns at once
 unless the recursive residual has converged (each thread reads that from the finished r.r), so the
 check costs one matvec per solve, not an extra iteration.
 """
@@ -494,7 +496,7 @@ def iterate_scalars(
 ):
     """One thread, end of an iteration: convergence test |r|^2 <= tol^2 |b|^2 on the device, on the
     true residual once the recursive one passes (replace_residual); iteration count; accumulators
-    rolled over for the next iteration (or reset for a restart from the true residual)."""
+    rolled over for the next iteration."""
     it = counters[C_ITER] + 1
     counters[C_ITER] = it
     counters[C_TOTAL_ITER] = counters[C_TOTAL_ITER] + 1
@@ -512,18 +514,17 @@ def iterate_scalars(
     elif it >= max_iterations or pq <= wp.float64(0.0) or not wp.isfinite(rr):
         go = 0
         counters[C_UNCONVERGED] = counters[C_UNCONVERGED] + 1
+    scalars[S_RZ_OLD] = scalars[S_RZ]
+    scalars[S_RZ_CROSS_LAST] = scalars[S_RZ_CROSS]
     if checked:
-        # restart from the true residual: beta = 0 next, its r.z (Jacobi; multigrid recomputes it)
+        # r now holds the true residual: continue from it (no restart), with its r.z (Jacobi;
+        # multigrid recomputes r.z after the V-cycle) and its mean, which is zero to round-off
         counters[C_RESTARTS] = counters[C_RESTARTS] + wp.where(converged, 0, 1)
-        scalars[S_RZ_OLD] = wp.float64(0.0)
         scalars[S_RZ] = scalars[S_RZ_TRUE]
-        scalars[S_RZ_CROSS_LAST] = wp.float64(0.0)
         scalars[S_MEAN_R] = wp.float64(0.0)
         scalars[S_SUM_R] = wp.float64(0.0)
     else:
-        scalars[S_RZ_OLD] = scalars[S_RZ]
         scalars[S_RZ] = scalars[S_RZ_NEXT]
-        scalars[S_RZ_CROSS_LAST] = scalars[S_RZ_CROSS]
         roll_residual_mean(n, scalars)
     scalars[S_RR] = wp.float64(0.0)
     scalars[S_PQ] = wp.float64(0.0)

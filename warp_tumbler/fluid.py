@@ -252,7 +252,7 @@ class PressureSolveStats:
     unconverged_solves: int
     """Solves that stopped at max_iterations above the tolerance (sticky)."""
     restarts: int
-    """Restarts from the true residual when the recurrence had drifted (sticky)."""
+    """Residual replacements that found the true residual above the tolerance (sticky)."""
 
 
 @dataclass
