@@ -25,7 +25,7 @@ from warp_tumbler.viz.rerun_logger import (LoggedScene, RunLogger, SliceGrid, op
                                            viewer_listening)
 from warp_tumbler.viz.target import RerunTarget  # noqa: E402
 
-DRY_ENTITIES = {paths.SPHERES, paths.DRUM_OUTLINE, paths.DRUM_MARK, paths.SPHERE_SCALE_BAR, paths.SPHERE_SCALE_LABELS,
+DRY_ENTITIES = {paths.WORLD, paths.SPHERES, paths.DRUM_OUTLINE, paths.DRUM_MARK, paths.SPHERE_SCALE_BAR, paths.SPHERE_SCALE_LABELS,
                 paths.BED_ANGLE, f"{paths.KINETIC_ENERGY}/translational", f"{paths.KINETIC_ENERGY}/rotational",
                 f"{paths.KINETIC_ENERGY}/total", paths.CONTACTS, paths.MAX_OVERLAP, paths.STEP_SIZE, paths.SIM_RATE}
 

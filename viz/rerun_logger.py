@@ -98,6 +98,12 @@ def scene_from_simulation(sim) -> LoggedScene:
                        dem_dt=sim.plan.dt)
 
 
+def layout_for(scene: LoggedScene):
+    """The default blueprint for this scene (with the slice view only for a liquid run)."""
+    return default_blueprint(liquid=scene.liquid_slice is not None, drum_radius=scene.drum_radius,
+                             drum_width=scene.drum_width, dem_dt=scene.dem_dt)
+
+
 # -- sinks -----------------------------------------------------------------------------------------
 
 
@@ -124,24 +130,25 @@ def viewer_executable() -> str | None:
     return str(candidate) if candidate.exists() else None
 
 
-def open_recording(target: RerunTarget, *, recording_name: str):
-    """A RecordingStream attached to the sink `target` names; UserError if that sink cannot work."""
+def open_recording(target: RerunTarget, *, recording_name: str, blueprint=None):
+    """A RecordingStream attached to the sink `target` names, with `blueprint` as the application's
+    default layout; UserError if that sink cannot work."""
     rec = rr.RecordingStream(APPLICATION_ID)
     if target.mode == "save":
-        rec.save(target.path)
+        rec.save(target.path, default_blueprint=blueprint)
     elif target.mode == "connect":
         url = target.url or DEFAULT_URL
         if not viewer_listening(url):
             raise UserError(f"--rerun connect: no Rerun viewer is listening at {url}; start one with `rerun` "
                             "(it listens on port 9876), or use --rerun spawn / --rerun save FILE.rrd")
-        rec.connect_grpc(url)
+        rec.connect_grpc(url, default_blueprint=blueprint)
     else:
-        _spawn(rec)
+        _spawn(rec, blueprint)
     rec.send_recording_name(recording_name)
     return rec
 
 
-def _spawn(rec) -> None:
+def _spawn(rec, blueprint) -> None:
     url = DEFAULT_URL
     if not viewer_listening(url):  # a viewer already there (or a tunnel to one) is used as it is
         if not has_display():
@@ -158,7 +165,7 @@ def _spawn(rec) -> None:
                 raise UserError(f"--rerun spawn: the viewer did not open port {DEFAULT_PORT} within {SPAWN_WAIT:.0f} s "
                                 "(see its messages above); try --rerun save FILE.rrd")
             wallclock.sleep(0.2)
-    rec.connect_grpc(url)
+    rec.connect_grpc(url, default_blueprint=blueprint)
 
 
 # -- the logger ------------------------------------------------------------------------------------
@@ -168,7 +175,7 @@ class RunLogger:
     """Logs a run's snapshots into one RecordingStream (see the module docstring)."""
 
     def __init__(self, recording, scene: LoggedScene, *, log_every: int = 1, sphere_speed_max: float | None = None,
-                 liquid_speed_max: float | None = None):
+                 liquid_speed_max: float | None = None, send_layout: bool = True):
         if log_every < 1:
             raise ValueError(f"log_every = {log_every}: must be >= 1")
         self.rec = recording
@@ -186,13 +193,15 @@ class RunLogger:
                                    gravity=scene.gravity)
         self._previous_clock: tuple[float, float] | None = None  # (sim time, wall time) of the last log
         self._midplane_shape: tuple[int, int] | None = None
-        liquid = scene.liquid_slice is not None
-        self.rec.send_blueprint(default_blueprint(liquid=liquid), make_active=False, make_default=True)
-        self._log_static(liquid=liquid)
+        if send_layout:  # a recording opened by open_recording has it already
+            self.rec.send_blueprint(layout_for(scene), make_active=False, make_default=True)
+        self._log_static(liquid=scene.liquid_slice is not None)
 
     @classmethod
     def open(cls, target: RerunTarget, scene: LoggedScene, **options) -> "RunLogger":
-        return cls(open_recording(target, recording_name=scene.name), scene, **options)
+        """A logger on a new recording sent to `target` (see warp_tumbler.viz.target)."""
+        recording = open_recording(target, recording_name=scene.name, blueprint=layout_for(scene))
+        return cls(recording, scene, send_layout=False, **options)
 
     # -- per snapshot ------------------------------------------------------------------------------
 
@@ -249,6 +258,7 @@ class RunLogger:
 
     def _log_static(self, *, liquid: bool) -> None:
         s = self.scene
+        self.rec.log(paths.WORLD, rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)  # scenes have gravity along -y
         ring = _circle(s.drum_radius)
         outline = [np.column_stack([ring, np.full(len(ring), z)]) for z in (0.0, s.drum_width)]
         outline.append(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, s.drum_width]]))
@@ -312,7 +322,7 @@ class RunLogger:
         x, edges = 1.25 * r, np.linspace(-r, r, SCALE_SEGMENTS + 1)
         strips = [[[x, edges[k], 0.0], [x, edges[k + 1], 0.0]] for k in range(SCALE_SEGMENTS)]
         colors = viridis((np.arange(SCALE_SEGMENTS) + 0.5) / SCALE_SEGMENTS)
-        self.rec.log(paths.SPHERE_SCALE_BAR, rr.LineStrips3D(strips, radii=r / 25.0, colors=colors), static=True)
+        self.rec.log(paths.SPHERE_SCALE_BAR, rr.LineStrips3D(strips, radii=r / 40.0, colors=colors), static=True)
 
     def _log_sphere_scale_labels(self) -> None:
         r = self.scene.drum_radius
