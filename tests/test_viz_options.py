@@ -36,7 +36,7 @@ def test_rerun_option_forms(values, expected):
 
 @pytest.mark.parametrize("values, message", [
     (["show"], "unknown mode"),
-    (["spawn", "test_tiny"], "give the scene before --rerun"),  # argparse's nargs='+' swallowed the scene
+    (["spawn", "test_tiny"], "give the scene or run file before --rerun"),  # argparse's nargs='+' swallowed the scene
     (["save"], "name the recording file"),
     (["save", "test_tiny"], "must end in .rrd"),
     (["save", "a.rrd", "b.rrd"], "unexpected"),

@@ -59,7 +59,7 @@ def parse_rerun_target(values: list[str] | None) -> RerunTarget | None:
     value = inline or (rest[0] if rest else None)
     if len(rest) > 1 or (head == "spawn" and value is not None):
         raise UserError(f"--rerun {' '.join(values)}: unexpected {' '.join(rest or [value])!r} "
-                        f"(use {USAGE}; give the scene before --rerun)")
+                        f"(use {USAGE}; give the scene or run file before --rerun)")
     if head == "spawn":
         return RerunTarget(mode="spawn")
     if head == "connect":
