@@ -191,7 +191,9 @@ def floor_estimate(grid: FluidGrid, levels: list) -> dict:
     # 20 B), residual (x, b, 3 beta -> r) 24 B, restriction (r) 4 B, prolongation (x r/w) 8 B
     level_bytes = 4 * 24 - 4 + 24 + 4 + 8
     mg_bytes = cg_bytes * cells + sum(level_bytes * (s[0] * s[1] * s[2]) for s in levels)
-    mg_nodes = 6 + 6 * (len(levels) - 1) + 1  # CG kernels, per-level kernels, the one-thread coarsest solve
+    # graph nodes: 6 CG kernels; per level 2 pre-sweeps, residual, restriction, prolongation, 2 post-sweeps;
+    # the one-thread coarsest solve
+    mg_nodes = 6 + 7 * (len(levels) - 1) + 1
     return dict(
         cells=cells,
         jacobi_bytes_per_iteration=jacobi_bytes,
@@ -225,7 +227,7 @@ def bench_solves(args):
         for method in ("jacobi", "multigrid"):
             variants = [{}]
             if method == "multigrid":
-                variants += [dict(smoothing_sweeps=2), dict(coarsest_sweeps=1)]
+                variants += [dict(smoothing_sweeps=2), dict(coarsest_cells_per_axis=8)]
             for options in variants:
                 timed = TimedSolve(grid, sample["rho"], problem["rhs"], problem["warm"], method=method, tolerance=args.tolerance,
                                    warm_start=mode == "warm", device=device, options=options)
