@@ -70,30 +70,35 @@ def coarsen_coefficients(
         coarse_z[I, J, K] = s / 16.0
 
 
+@wp.func
+def relax_cell(color: int, from_zero: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x: Array3, i: int, j: int, k: int):
+    """Red-black Gauss-Seidel at cell (i, j, k) for the half sweep of ``color``: a cell of that
+    colour gets x_c = (b_c + sum beta x_nb) / sum beta; with ``from_zero`` the neighbours count as 0
+    and a cell of the other colour is zeroed (the first sweep of a correction that starts from 0)."""
+    if (i + j + k) % 2 == color:
+        sd = neighbour_sum_and_diagonal(x, beta_x, beta_y, beta_z, i, j, k)
+        value = float(0.0)
+        if sd[1] > 0.0:
+            if from_zero != 0:
+                value = b[i, j, k] / sd[1]
+            else:
+                value = (b[i, j, k] + sd[0]) / sd[1]
+        x[i, j, k] = value
+    elif from_zero != 0:
+        x[i, j, k] = 0.0
+
+
 @wp.kernel
 def smooth_red_black(
     color: int, from_zero: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x: Array3
 ):
-    """One Gauss-Seidel half sweep over the cells with (i + j + k) % 2 == color:
-    x_c = (b_c + sum beta x_nb) / sum beta. With ``from_zero`` the neighbours are taken as 0
-    and the other colour is zeroed (the first sweep of a correction that starts from 0).
-    Launched over (nx, ny, ceil(nz/2)): each thread owns cells k = 2 kh and 2 kh + 1."""
+    """One Gauss-Seidel half sweep (relax_cell). Launched over (nx, ny, ceil(nz/2)): each thread
+    owns cells k = 2 kh and 2 kh + 1, one of each colour."""
     i, j, kh = wp.tid()
-    nz = x.shape[2]
     for s in range(2):
         k = 2 * kh + s
-        if k < nz:
-            if (i + j + k) % 2 == color:
-                sd = neighbour_sum_and_diagonal(x, beta_x, beta_y, beta_z, i, j, k)
-                value = float(0.0)
-                if sd[1] > 0.0:
-                    if from_zero != 0:
-                        value = b[i, j, k] / sd[1]
-                    else:
-                        value = (b[i, j, k] + sd[0]) / sd[1]
-                x[i, j, k] = value
-            elif from_zero != 0:
-                x[i, j, k] = 0.0
+        if k < x.shape[2]:
+            relax_cell(color, from_zero, beta_x, beta_y, beta_z, b, x, i, j, k)
 
 
 @wp.kernel
@@ -193,21 +198,11 @@ def remove_mean(a: Array3):
 
 @wp.func
 def half_sweep_serial(color: int, from_zero: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x: Array3):
-    """smooth_red_black's update over the whole (tiny) array in one thread."""
+    """smooth_red_black over the whole (tiny) array in one thread."""
     for i in range(x.shape[0]):
         for j in range(x.shape[1]):
             for k in range(x.shape[2]):
-                if (i + j + k) % 2 == color:
-                    sd = neighbour_sum_and_diagonal(x, beta_x, beta_y, beta_z, i, j, k)
-                    value = float(0.0)
-                    if sd[1] > 0.0:
-                        if from_zero != 0:
-                            value = b[i, j, k] / sd[1]
-                        else:
-                            value = (b[i, j, k] + sd[0]) / sd[1]
-                    x[i, j, k] = value
-                elif from_zero != 0:
-                    x[i, j, k] = 0.0
+                relax_cell(color, from_zero, beta_x, beta_y, beta_z, b, x, i, j, k)
 
 
 @wp.kernel
