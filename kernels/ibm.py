@@ -432,6 +432,22 @@ def rigid_motion_from_moments(
     angular_velocity[s] = wp.vec3(wp.float32(omega[0]), wp.float32(omega[1]), wp.float32(omega[2]))
 
 
+@wp.kernel
+def add_reaction_to_moments(
+    body_force: wp.array(dtype=wp.vec3),
+    body_torque: wp.array(dtype=wp.vec3),
+    dt: float,
+    # in-out
+    moments: wp.array2d(dtype=wp.vec3d),
+):
+    """The sphere takes back what its markers gave the liquid (Newton's third law): its momentum and
+    angular momentum lose dt F and dt T before the rigid fit, so liquid plus spheres conserve both."""
+    s = wp.tid()
+    dt64 = wp.float64(dt)
+    moments[s, MOM_LINEAR] = moments[s, MOM_LINEAR] - dt64 * wp.vec3d(body_force[s])
+    moments[s, MOM_ANGULAR] = moments[s, MOM_ANGULAR] - dt64 * wp.vec3d(body_torque[s])
+
+
 # --- markers: frames, delta kernels, interpolation, spreading -------------------------------
 
 

@@ -90,7 +90,7 @@ class DrumConfig:
 class ParticlesConfig:
     """[particles]: monodisperse spheres."""
 
-    count: int = param(unit="", ge=1, le=50_000_000, doc="number of spheres")
+    count: int = param(unit="", ge=0, le=50_000_000, doc="number of spheres (0: a liquid-only drum)")
     diameter: float = param(unit="m", gt=0.0)
     density: float = param(unit="kg/m^3", gt=0.0)
 
@@ -166,6 +166,30 @@ class OutputConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class LiquidConfig:
+    """[liquid]: the interstitial liquid, solved on a staggered grid; absent for a dry scene."""
+
+    density: float = param(unit="kg/m^3", gt=0.0, doc="liquid density (sunflower oil: 919)")
+    kinematic_viscosity: float = param(unit="m^2/s", gt=0.0, doc="nu (sunflower oil at 25 C: 7.0e-5)")
+    cells_per_diameter: float = param(10.0, unit="", ge=2.0, le=64.0,
+                                      doc="d/h; h is then adjusted so the drum width is whole cells")
+    margin_cells: int = param(3, ge=1, le=64, doc="cells between the drum and the grid's box walls")
+    time_step: float = param(unit="s", gt=0.0, doc="fluid step; DEM substeps fill it evenly")
+    time_scheme: str = param("euler", choices=("euler", "ab2"), doc="forward Euler (the seed's) or Adams-Bashforth 2")
+    cfl_number: float = param(0.5, gt=0.0, le=1.0, doc="C of the CFL limit dt <= C h / (largest speed)")
+    pressure_method: str = param("multigrid", choices=("multigrid", "jacobi"), doc="CG preconditioner")
+    pressure_tolerance: float = param(1.0e-6, gt=0.0, lt=1.0, doc="relative residual of the pressure solve")
+    pressure_max_iterations: int = param(500, ge=1, le=100_000)
+    delta_kernel: str = param("roma3", choices=("roma3", "peskin4"), doc="regularised delta of the markers")
+    solid_fraction: str = param("subsample", choices=("subsample", "corner"),
+                                doc="alpha of a cell: smoothed 2^3 sub-sampling or the corner formula")
+
+    @property
+    def dynamic_viscosity(self) -> float:
+        return self.density * self.kinematic_viscosity
+
+
+@dataclass(frozen=True, kw_only=True)
 class Config:
     """A whole scene file."""
 
@@ -177,12 +201,19 @@ class Config:
     fill: FillConfig = field(default_factory=FillConfig)
     run: RunConfig = field(default=None)
     output: OutputConfig = field(default_factory=OutputConfig)
+    liquid: LiquidConfig | None = field(default=None)
     source: str = field(default="<dict>", compare=False, metadata=dict(internal=True))
     toml_text: str = field(default="", compare=False, metadata=dict(internal=True))
 
     @property
     def sections(self):
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if not f.metadata.get("internal")}
+        """The tables present (an absent optional table such as [liquid] is left out)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if not f.metadata.get("internal") and getattr(self, f.name) is not None}
+
+    @property
+    def is_liquid(self) -> bool:
+        return self.liquid is not None
 
 
 _REQUIRED_SECTIONS = ("drum", "particles", "run")
@@ -267,7 +298,9 @@ _SECTION_TYPES = {
     "fill": FillConfig,
     "run": RunConfig,
     "output": OutputConfig,
+    "liquid": LiquidConfig,
 }
+_OPTIONAL_SECTIONS = ("liquid",)
 
 
 def config_from_dict(data: dict, *, source: str = "<dict>", toml_text: str = "") -> Config:
@@ -280,7 +313,8 @@ def config_from_dict(data: dict, *, source: str = "<dict>", toml_text: str = "")
     for key in _REQUIRED_SECTIONS:
         if key not in data:
             raise ConfigError(f"[{key}]: missing section (required)")
-    sections = {name: _section_from_table(cls, name, data.get(name, {})) for name, cls in _SECTION_TYPES.items()}
+    sections = {name: _section_from_table(cls, name, data.get(name, {})) for name, cls in _SECTION_TYPES.items()
+                if name not in _OPTIONAL_SECTIONS or name in data}
     cfg = Config(**sections, source=source, toml_text=toml_text)
     _check_scene(cfg)
     return cfg
@@ -379,7 +413,8 @@ def reference_markdown() -> str:
              "with the key and value named.", ""]
     for section, cls in _SECTION_TYPES.items():
         hints = get_type_hints(cls)
-        required = " (required)" if section in _REQUIRED_SECTIONS else ""
+        required = (" (required)" if section in _REQUIRED_SECTIONS
+                    else " (optional: its presence makes a liquid scene)" if section in _OPTIONAL_SECTIONS else "")
         lines += [f"## [{section}]{required}", "", (cls.__doc__ or "").strip().split("\n")[0].split(": ", 1)[-1], "",
                   "| key | type | default | unit | allowed | meaning |", "| --- | --- | --- | --- | --- | --- |"]
         for f in dataclasses.fields(cls):
@@ -395,6 +430,8 @@ def reference_markdown() -> str:
             else:
                 default = "required"
             bounds = [f"{op} {m[k]}" for k, op in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")) if m.get(k) is not None]
+            if m.get("choices"):
+                bounds.append(" or ".join(f"`{c!r}`" for c in m["choices"]))
             lines.append(f"| `{f.name}` | {type_name} | {default} | {m.get('unit', '')} | {', '.join(bounds)} | {m.get('doc', '')} |")
         lines.append("")
     return "\n".join(lines)

@@ -247,9 +247,9 @@ def _quadrant_disc_area(x: np.ndarray, y: np.ndarray, rho: np.ndarray) -> np.nda
     return np.where(x * x + y * y <= rho * rho, x * y, clipped)
 
 
-def _disc_rectangle_area(rho, x0, x1, y0, y1):
-    """Area of the disc of radius rho about 0 within [x0, x1] x [y0, y1], by inclusion-exclusion of
-    signed quadrant areas."""
+def disc_rectangle_area(rho, x0, x1, y0, y1):
+    """Area of the disc of radius rho about 0 within [x0, x1] x [y0, y1] (float64, exact; arrays
+    broadcast), by inclusion-exclusion of signed quadrant areas."""
 
     def signed(x, y):
         return np.sign(x) * np.sign(y) * _quadrant_disc_area(np.abs(x), np.abs(y), rho)
@@ -282,7 +282,7 @@ def exact_ball_box_volume(lo: np.ndarray, hi: np.ndarray, radius: float) -> np.n
         for node, weight in zip(_GAUSS_NODES, _GAUSS_WEIGHTS):
             z = mid + half * node
             rho = np.sqrt(np.maximum(r * r - z * z, 0.0))
-            volume += weight * half * _disc_rectangle_area(rho, lo[..., 0], hi[..., 0], lo[..., 1], hi[..., 1])
+            volume += weight * half * disc_rectangle_area(rho, lo[..., 0], hi[..., 0], lo[..., 1], hi[..., 1])
     return volume
 
 
@@ -438,11 +438,14 @@ class ImmersedBoundary:
                 device=self.device,
             )
 
-    def fit_rigid_motion(self, *, velocity: FaceField, density: wp.array, position: wp.array, radius: wp.array) -> None:
+    def fit_rigid_motion(self, *, velocity: FaceField, density: wp.array, position: wp.array, radius: wp.array,
+                         reaction: tuple | None = None) -> None:
         """Per sphere, the alpha rho-weighted moments of the face velocity inside it (``moments``:
         mass, linear momentum P = sum alpha rho u h^3, angular momentum L = sum alpha rho r x u h^3 and
         the discrete inertia) and the rigid motion (``rigid_velocity``, ``rigid_angular_velocity``)
-        that carries the same P and L."""
+        that carries the same P and L. reaction = (force [N], torque [N m], dt [s]): per-sphere
+        force and torque the sphere gave away (its markers' push on the liquid); P and L lose
+        dt force and dt torque before the fit, so blending to the fit hands them back."""
         if self.sphere_count == 0:
             return
         self.moments.zero_()
@@ -454,6 +457,10 @@ class ImmersedBoundary:
             block_dim=self._block,
             device=self.device,
         )
+        if reaction is not None:
+            force, torque, dt = reaction
+            wp.launch(ibm.add_reaction_to_moments, dim=self.sphere_count, inputs=[force, torque, float(dt)],
+                      outputs=[self.moments], device=self.device)
         wp.launch(
             ibm.rigid_motion_from_moments, dim=self.sphere_count, inputs=[self.moments, self.rigid_velocity, self.rigid_angular_velocity], device=self.device
         )

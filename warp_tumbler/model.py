@@ -68,7 +68,8 @@ class Model:
     @property
     def search_radius(self) -> float:
         """Largest centre distance a listed pair can have [m]."""
-        return 2.0 * float(self.particle_radius.numpy().max()) + self.skin
+        radius = self.particle_radius.numpy()
+        return 2.0 * float(radius.max() if radius.size else 0.0) + self.skin
 
     @property
     def rebuild_distance(self) -> float:

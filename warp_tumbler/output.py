@@ -60,9 +60,9 @@ def fresh_path(path: Path) -> Path:
 
 
 class RunWriter:
-    """Writes one run file. Use: create → write_static → start_snapshots → write_snapshot … → close.
+    """Writes one run file. Use: create → write_attrs/write_dataset → start_snapshots → write_snapshot … → close.
 
-    snapshot_fields: name -> (per-snapshot shape, dtype), e.g. {"position": ((N, 3), "f4")}.
+    snapshot_fields: name -> (per-snapshot shape, dtype[, attrs dict]), e.g. {"position": ((N, 3), "f4")}.
     """
 
     def __init__(self, path: str | Path, *, overwrite: bool = False):
@@ -89,14 +89,36 @@ class RunWriter:
     def start_snapshots(self, snapshot_fields: dict):
         """Create the growing datasets and enter SWMR mode (no new objects after this)."""
         g = self.file.require_group("snapshots")
-        for name, (shape, dtype) in snapshot_fields.items():
+        for name, (shape, dtype, *attrs) in snapshot_fields.items():
             shape = tuple(shape)
             self._fields[name] = g.create_dataset(
-                name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype, chunks=(1, *shape) if shape else (256,))
+                name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype,
+                chunks=(256,) if not shape else (1, *shape) if all(shape) else True)  # a scene may have no spheres
+            for key, value in (attrs[0] if attrs else {}).items():
+                self._fields[name].attrs[key] = value
         # attributes close() updates are created now: SWMR mode allows changing, not adding
         self.file.attrs["wall_time"] = 0.0
         self.file.attrs["substeps"] = np.int64(0)
         self.file.swmr_mode = True
+
+    def start_checkpoint(self, checkpoint_fields: dict):
+        """Create /checkpoint's fixed-shape datasets (name -> (shape, dtype)); call before
+        start_snapshots (SWMR mode allows writing into them later, not creating them)."""
+        g = self.file.require_group("checkpoint")
+        g.attrs["time"] = float("nan")
+        g.attrs["written"] = np.int64(0)
+        for name, (shape, dtype) in checkpoint_fields.items():
+            self._checkpoint = getattr(self, "_checkpoint", {})
+            self._checkpoint[name] = g.create_dataset(name, shape=tuple(shape), dtype=dtype)
+
+    def write_checkpoint(self, values: dict, *, time: float):
+        """Overwrite /checkpoint with the full state at `time` [s] and flush."""
+        for name, dataset in self._checkpoint.items():
+            dataset[...] = values[name]
+        g = self.file["checkpoint"]
+        g.attrs["time"] = float(time)
+        g.attrs["written"] = np.int64(g.attrs["written"] + 1)
+        self.file.flush()
 
     def write_snapshot(self, values: dict):
         """Append one snapshot; 'time' is resized last so readers never see a half-written one."""

@@ -109,6 +109,7 @@ def run_simulate(args: argparse.Namespace) -> int:
                   file=sys.stderr)
         writer.write_attrs("fill", {"settled": fill.settled, "settle_time": fill.settle_time,
                                     "rms_speed": fill.rms_speed, "seed": fill.seed})
+        writer.start_checkpoint(sim.checkpoint_fields())
         writer.start_snapshots(sim.snapshot_fields())
         on_snapshot = writer.write_snapshot
         if logger is not None:
@@ -126,6 +127,9 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise
     finally:
         wall = time.perf_counter() - start
+        if status in ("complete", "interrupted") and writer.snapshot_count:
+            # the full state at the end (a failed run's state may hold the NaN that stopped it)
+            writer.write_checkpoint(sim.checkpoint_values(), time=sim.stepper.time())
         writer.close(status=status, wall_time=wall, substeps=sim.substeps_done)
         if logger is not None:
             logger.close()

@@ -35,8 +35,10 @@ def cell_grid(model: Model) -> dem_kernels.CellGrid:
 
 def cell_capacity(model: Model) -> int:
     """Spheres a cell can hold: centres at least ~1.9 r_min apart in a cube of one search radius."""
-    r_min = float(model.particle_radius.numpy().min())
-    per_axis = math.floor(model.search_radius / (1.9 * r_min)) + 1
+    radius = model.particle_radius.numpy()
+    if radius.size == 0:
+        return 1
+    per_axis = math.floor(model.search_radius / (1.9 * float(radius.min()))) + 1
     return int(max(8, per_axis**3))
 
 
@@ -149,7 +151,7 @@ class DEMStepper:
 
     def take_max_overlap(self) -> float:
         """Largest overlap any sphere had since the last call [m]; resets the record."""
-        value = float(self.state.max_overlap.numpy().max())
+        value = float(self.state.max_overlap.numpy().max(initial=0.0))
         self.state.max_overlap.zero_()
         return value
 

@@ -1,0 +1,172 @@
+"""The liquid-immersed tumbler: spheres, liquid and drum coupled (warp_tumbler/coupling.py).
+
+CPU device, coarse grids: each test names the physics it checks and why its bound is what it is.
+"""
+
+import h5py
+import numpy as np
+import pytest
+
+from warp_tumbler.cli import main
+from warp_tumbler.config import config_from_dict, load_config
+from warp_tumbler.simulation import Simulation
+
+
+def liquid_scene(*, count=0, diameter=0.01, drum_diameter=0.04, drum_width=0.012, rpm=30.0, nu=1.0e-3,
+                 cells_per_diameter=4.0, time_step=5.0e-4, duration=0.15, interval=0.05, gravity=(0.0, -9.81, 0.0)):
+    return config_from_dict({
+        "scene": {"name": "liquid_test", "gravity": list(gravity)},
+        "drum": {"diameter": drum_diameter, "width": drum_width, "rotation_rpm": rpm, "spin_up_time": 0.0},
+        "particles": {"count": count, "diameter": diameter, "density": 2490.0},
+        "fill": {"settle": False},
+        "contact": {"stiffness_normal": 2.0e4},
+        "liquid": {"density": 1000.0, "kinematic_viscosity": nu, "cells_per_diameter": cells_per_diameter,
+                   "margin_cells": 2, "time_step": time_step},
+        "run": {"duration": duration}, "output": {"snapshot_interval": interval}})
+
+
+def polar(sim, plane):
+    """(r, u_theta, u_r) on the mid-plane of the run's grid, as (ny, nx) arrays."""
+    g = sim.stepper.grid
+    nx, ny, _ = g.shape
+    x = g.origin[0] + g.spacing * (np.arange(nx) + 0.5)
+    y = g.origin[1] + g.spacing * (np.arange(ny) + 0.5)
+    X, Y = np.meshgrid(x, y)
+    r = np.hypot(X, Y)
+    safe = np.maximum(r, 1e-12)
+    return r, (-Y * plane[..., 0] + X * plane[..., 1]) / safe, (X * plane[..., 0] + Y * plane[..., 1]) / safe
+
+
+def test_particle_free_drum_spins_up_to_rigid_rotation(device):
+    """A liquid drum (nu = 1e-3 m^2/s, spin-up time R^2/(j1^2 nu) = 0.03 s) started impulsively
+    turns rigidly after 0.15 s: everywhere inside r < R - 2h, |u_theta - Omega r| and |u_r| below
+    1e-3 Omega R (measured 4e-7: the cylinder's body forcing and markers and the turning end plates
+    all agree on Omega x r, so rigid rotation is an exact discrete steady state)."""
+    cfg = liquid_scene()
+    sim = Simulation(cfg, device=device)
+    sim.settle()
+    snaps = []
+    sim.run(on_snapshot=snaps.append)
+    omega, radius, h = cfg.drum.angular_velocity, cfg.drum.radius, sim.stepper.grid.spacing
+    r, u_theta, u_r = polar(sim, snaps[-1]["liquid_velocity_midplane"])
+    inside = r < radius - 2.0 * h
+    assert np.abs(u_theta - omega * r)[inside].max() < 1e-3 * omega * radius
+    assert np.abs(u_r)[inside].max() < 1e-3 * omega * radius
+    # and it did spin up from rest: the first snapshot after the start is far from rigid
+    r, u_theta, _ = polar(sim, snaps[1]["liquid_velocity_midplane"])
+    assert np.abs(u_theta - omega * r)[inside].max() > 1e-3 * omega * radius or snaps[1]["time"] > 0.1
+
+
+def test_coupling_hands_the_markers_reaction_back_to_the_spheres(device):
+    """Newton's third law across the interface. Two spheres moving in liquid at rest, drum at rest,
+    no gravity: one forcing pass (P2: volume part, then markers on the fluid share) and one rigid
+    fit (P3) with the fluid solve left out. The volume part puts each sphere's momentum (its
+    alpha-weighted grid mass times its velocity) on the grid; the markers then push liquid along,
+    and the spheres give exactly that back, so the grid's total momentum is still the spheres'
+    initial momentum, to float32 round-off (1e-5 relative), while the spheres have slowed."""
+    cfg = liquid_scene(count=2, drum_diameter=0.06, drum_width=0.03, rpm=0.0, gravity=(0.0, 0.0, 0.0))
+    position = np.array([[-0.012, 0.0, 0.015], [0.012, 0.003, 0.015]])
+    velocity = np.array([[0.05, 0.01, 0.0], [-0.02, 0.0, 0.03]])
+    sim = Simulation(cfg, device=device, position=position, velocity=velocity)
+    st = sim.stepper
+    fluid = st.fluid_states[0]
+    st._mixture_into(fluid)
+    st.force_to_spheres(fluid)
+    st.rigidify(fluid)
+    mass = st.ib.moments.numpy()[:, 0, :]  # per sphere, per axis: sum of alpha rho_face h^3 [kg]
+    after = sim.state.velocity.numpy().astype(float)
+    expected = np.sum(mass * velocity, axis=0)
+    np.testing.assert_allclose(st.grid_momentum(), expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
+    pushed = st.reaction_force.numpy()
+    assert np.all(np.sum(pushed * velocity, axis=1) > 0.0)  # the markers pushed the liquid along
+    assert np.all(np.linalg.norm(after, axis=1) < np.linalg.norm(velocity, axis=1))
+
+
+def test_liquid_run_file_has_the_midplane_and_solver_record(tmp_path, device):
+    """`simulate` on a liquid scene records the mid-plane velocity (with where it lies), the
+    pressure solver's iterations and residual, and opens in the XDMF writer's terms."""
+    out = tmp_path / "liquid.h5"
+    assert main(["simulate", "test_liquid_tiny", "--device", device, "--out", str(out), "--quiet"]) == 0
+    cfg = load_config("test_liquid_tiny")
+    with h5py.File(out, "r") as f:
+        s = f["snapshots"]
+        plane = s["liquid_velocity_midplane"]
+        assert plane.shape[0] == len(s["time"]) == 5 and plane.shape[-1] == 3
+        assert plane.attrs["spacing"] == pytest.approx(f["scene"].attrs["grid_spacing"])
+        assert plane.attrs["origin"][2] == pytest.approx(0.5 * cfg.drum.width)
+        assert np.isfinite(plane[:]).all() and np.abs(plane[-1]).max() > 0.0
+        assert (s["pressure_iterations"][1:] > 0).all()
+        assert (s["pressure_residual"][1:] <= cfg.liquid.pressure_tolerance).all()
+        # the full state at the end: every DEM and liquid array, at the last snapshot's time
+        c = f["checkpoint"]
+        assert c.attrs["written"] == 1 and c.attrs["time"] == pytest.approx(s["time"][-1])
+        np.testing.assert_array_equal(c["dem/position"][:].astype("f4"), s["position"][-1])
+        nx, ny, nz = f["scene"].attrs["grid_shape"]
+        assert c["liquid/velocity_x"].shape == (nx + 1, ny, nz) and c["liquid/pressure"].shape == (nx, ny, nz)
+    assert (tmp_path / "liquid.xdmf").exists()
+
+
+def test_oil_scenes_plan_whole_steps():
+    """The seed's oil scenes: oil numbers, d/h near 10, the fluid step filled by whole DEM
+    substeps and snapshots on block ends."""
+    from warp_tumbler.coupling import fluid_grid_for
+    from warp_tumbler.simulation import plan_run
+
+    for rpm in (2, 5, 20):
+        cfg = load_config(f"oil_{rpm}rpm")
+        assert (cfg.liquid.density, cfg.liquid.kinematic_viscosity) == (919.0, 7.0e-5)
+        grid = fluid_grid_for(cfg)
+        assert cfg.particles.diameter / grid.spacing == pytest.approx(10.0, rel=0.02)
+        assert grid.shape[2] * grid.spacing == pytest.approx(cfg.drum.width)
+        plan = plan_run(cfg)
+        assert plan.fluid_dt == pytest.approx(plan.substeps_per_fluid_step * plan.dt)
+        assert plan.fluid_dt <= cfg.liquid.time_step
+        assert plan.snapshot_interval == pytest.approx(cfg.output.snapshot_interval, rel=1e-6)
+
+
+def haberman_factor(x):
+    """Drag on a sphere on the axis of a tube, over Stokes drag, at radius ratio x = r/R (DESIGN.md sec. 5)."""
+    f = -2.1050 * x + 2.0865 * x**3 - 1.7068 * x**5 + 0.72603 * x**6
+    return (1.0 - 0.75857 * x**5) / (1.0 + f)
+
+
+def terminal_speed(*, diameter, tube_radius, rho_p, rho_f, mu, g):
+    """Settling speed where weight less buoyancy equals the Schiller-Naumann drag times the Haberman
+    wall factor (the wall factor is Stokes'; at Re ~ 0.5 the inertial correction is 7%)."""
+    r = 0.5 * diameter
+    weight = (rho_p - rho_f) * g * 4.0 / 3.0 * np.pi * r**3
+    speed = 0.01
+    for _ in range(100):
+        reynolds = rho_f * speed * diameter / mu
+        speed = weight / (6.0 * np.pi * mu * r * haberman_factor(r / tube_radius) * (1.0 + 0.15 * reynolds**0.687))
+    return speed
+
+
+def test_sphere_settles_at_the_drag_law_speed_in_a_tube(device):
+    """A glass sphere released on the axis of the drum, with gravity along the axis, so the drum is a
+    tube (r/R = 1/4, Haberman factor 1.98) closed by the end plates. Expected terminal speed 0.0356
+    m/s (Re 0.49). The diffuse interface makes the sphere hydrodynamically larger by ~0.3 h (larger
+    Stokes drag and wall factor): measured 0.0263 m/s at d/h = 4 (-26%), 0.0304 at d/h = 6 (-15%),
+    (docs/BENCHMARKS.md). At this test's d/h = 4 it must settle 20-32% slower than the law, steadily
+    (its speed constant to 2% over the last 0.15 s)."""
+    d, rho_f, mu, g = 0.006, 919.0, 0.4, 9.81
+    tube_radius, length = 2.0 * d, 6.0 * d
+    cfg = config_from_dict({
+        "scene": {"name": "settling", "gravity": [0.0, 0.0, -g]},
+        "drum": {"diameter": 2.0 * tube_radius, "width": length, "rotation_rpm": 0.0},
+        "particles": {"count": 1, "diameter": d, "density": 2490.0},
+        "fill": {"settle": False}, "contact": {"stiffness_normal": 2.0e4},
+        "liquid": {"density": rho_f, "kinematic_viscosity": mu / rho_f, "cells_per_diameter": 4.0,
+                   "margin_cells": 2, "time_step": 1.0 / 3000.0},
+        "run": {"duration": 0.3}, "output": {"snapshot_interval": 0.05}})
+    sim = Simulation(cfg, device=device, position=np.array([[0.0, 0.0, length - 1.5 * d]]))
+    sim.settle()
+    snaps = []
+    sim.run(on_snapshot=snaps.append)
+    speeds = np.array([-s["velocity"][0, 2] for s in snaps])
+    expected = terminal_speed(diameter=d, tube_radius=tube_radius, rho_p=2490.0, rho_f=rho_f, mu=mu, g=g)
+    assert expected == pytest.approx(0.0356, rel=0.01)
+    assert 0.68 * expected < speeds[-1] < 0.80 * expected
+    assert np.ptp(speeds[-4:]) < 0.02 * speeds[-1]
+    # it stayed on the axis
+    assert np.hypot(*snaps[-1]["position"][0, :2]) < 0.01 * d

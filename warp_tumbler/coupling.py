@@ -1,0 +1,309 @@
+"""The liquid-immersed tumbler: DEM, liquid solver and immersed boundary in the seed's order.
+
+One fluid step n -> n+1 (DESIGN.md sec. 4; docs/COUPLING.md for the pieces):
+
+    P1  DEM substeps filling dt: contact forces only (gravity, buoyancy and drag come from the
+        liquid through the rigid fit of P3)
+    P2  alpha, rho^{n+1}, mu^{n+1} from the new positions
+    F1  momentum predictor u~ (rho^{n+1} u~ = rho^n u^n + dt (F - A))
+    P2  forcing of u~ to the spheres' velocity: volume part on the solid share of every face,
+        marker part on the fluid share (the straddling-cell rule), the markers' reaction kept
+    F2  projection (pressure solve)
+    P3  rigid fit of the momentum inside each sphere, less its markers' reaction -> the spheres'
+        velocity and spin; the interior is blended to that rigid motion
+    B   the drum's cylinder: wall markers driven to Omega x r
+
+A block is two fluid steps (the liquid states ping-pong a -> b -> a), captured once as a graph.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from warp_tumbler.config import Config
+from warp_tumbler.fluid import FaceField, FluidGrid, FluidModel, FluidSolver, PressureOptions
+from warp_tumbler.kernels import coupling as ck
+from warp_tumbler.markers import CouplingOptions, ImmersedBoundary, MarkerSet, disc_rectangle_area
+from warp_tumbler.model import Model, State
+from warp_tumbler.stepper import DEMStepper
+
+FLUID_STEPS_PER_BLOCK = 2  # the two liquid states ping-pong
+
+
+def drum_body_fraction(grid: FluidGrid, *, axis: int, drum_radius: float) -> np.ndarray:
+    """Share of each `axis`-face control volume (a cube of edge h on the face) outside the cylinder
+    of radius R about the z axis, exact (the disc-square area), shape grid.face_shape(axis)."""
+    x, y, _ = grid.face_centres(axis)
+    h = grid.spacing
+    inside = disc_rectangle_area(drum_radius, x - 0.5 * h, x + 0.5 * h, y - 0.5 * h, y + 0.5 * h) / (h * h)
+    return np.clip(1.0 - inside, 0.0, 1.0)
+
+
+def fluid_grid_for(cfg: Config) -> FluidGrid:
+    """The drum's bounding box with h close to d / cells_per_diameter and the width whole cells."""
+    liquid = cfg.liquid
+    cells_across_width = max(2, round(cfg.drum.width * liquid.cells_per_diameter / cfg.particles.diameter))
+    return FluidGrid.for_drum(diameter=cfg.drum.diameter, width=cfg.drum.width,
+                              cells_across_width=cells_across_width, margin_cells=liquid.margin_cells)
+
+
+class LiquidStepper:
+    """Advances spheres and liquid together by blocks of two fluid steps (see the module doc).
+
+    Exposes what Simulation uses of a DEMStepper (advance, block_time, time, status, contact_count,
+    take_max_overlap, kinetic_energy) plus the liquid's read-outs.
+    """
+
+    def __init__(self, cfg: Config, model: Model, state: State, *, fluid_dt: float, substeps_per_fluid_step: int,
+                 use_graph: bool = True):
+        liquid = cfg.liquid
+        self.cfg = cfg
+        self.model = model
+        self.state = state
+        self.device = model.device
+        self.fluid_dt = float(fluid_dt)
+        self.substeps_per_fluid_step = substeps_per_fluid_step
+        self.substeps = FLUID_STEPS_PER_BLOCK * substeps_per_fluid_step
+        self.use_graph = use_graph
+        self.graph = None
+        # P1: the DEM adds contact forces only; gravity acts on the mixture in the liquid solve
+        self.dem = DEMStepper(model, state, substeps=substeps_per_fluid_step, use_graph=False, gravity=(0.0, 0.0, 0.0))
+
+        self.grid = fluid_grid_for(cfg)
+        self.fluid_density = liquid.density
+        self.fluid_viscosity = liquid.dynamic_viscosity
+        self.particle_density = cfg.particles.density
+        self.solver = FluidSolver(FluidModel(
+            grid=self.grid, gravity=tuple(cfg.scene.gravity), time_scheme=liquid.time_scheme,
+            cfl_number=liquid.cfl_number,
+            pressure=PressureOptions(method=liquid.pressure_method, tolerance=liquid.pressure_tolerance,
+                                     max_iterations=liquid.pressure_max_iterations)), device=self.device)
+        self.fluid_states = [self.solver.state(density=self.fluid_density, viscosity=self.fluid_viscosity)
+                             for _ in range(2)]
+        radius = model.particle_radius.numpy().astype(np.float64)
+        self.ib = ImmersedBoundary(self.grid, sphere_count=model.particle_count,
+                                   max_radius=float(radius.max()) if radius.size else 0.0,
+                                   options=CouplingOptions(delta=liquid.delta_kernel, solid_fraction=liquid.solid_fraction),
+                                   device=self.device)
+        h = self.grid.spacing
+        self.sphere_markers = (MarkerSet.for_spheres(radius=radius, spacing=h, device=self.device)
+                               if model.particle_count else None)
+        self.drum_markers = MarkerSet.for_drum(radius=cfg.drum.radius, width=cfg.drum.width, spacing=h,
+                                               layer_thickness=h, device=self.device)
+        self.force = FaceField.zeros(self.grid, device=self.device)
+        self.fluid_share = FaceField.zeros(self.grid, device=self.device)
+        self.drum_fraction = FaceField(**{name: wp.array(drum_body_fraction(self.grid, axis=a, drum_radius=cfg.drum.radius),
+                                                         dtype=wp.float32, device=self.device)
+                                          for a, name in enumerate("xyz")})
+        self.reaction_force = wp.zeros(model.particle_count, dtype=wp.vec3, device=self.device)
+        self.reaction_torque = wp.zeros(model.particle_count, dtype=wp.vec3, device=self.device)
+        self.static_walls = wp.zeros(2, dtype=wp.float32, device=self.device)
+        nx, ny, nz = self.grid.shape
+        self.midplane = wp.zeros((ny, nx, 3), dtype=wp.float32, device=self.device)
+        # the plane z = W/2: through cell centres if nz is odd, else between layers nz/2 - 1 and nz/2
+        self.midplane_layers = ((nz - 1) // 2, nz // 2)
+        # the first fluid step needs rho^n of the initial fill
+        self._initial_fields()
+
+    # -- pieces -----------------------------------------------------------------------------------
+
+    def _mixture_into(self, fluid_state):
+        self.ib.compute_solid_fraction(position=self.state.position, radius=self.model.particle_radius)
+        # markers drive only what neither a sphere nor the drum's body holds
+        for extra, fraction in zip(self.drum_fraction.components, self.ib.solid_fraction.components):
+            wp.launch(ck.add_fraction, dim=fraction.shape, inputs=[extra], outputs=[fraction], device=self.device)
+        self.ib.compute_mixture_fields(fluid_density=self.fluid_density, particle_density=self.particle_density,
+                                       fluid_viscosity=self.fluid_viscosity, density_out=fluid_state.density,
+                                       viscosity_out=fluid_state.viscosity)
+
+    def _initial_fields(self):
+        for fluid_state in self.fluid_states:
+            self._mixture_into(fluid_state)
+
+    def reset_liquid(self):
+        """Liquid at rest around the spheres where they are now (after the fill has settled)."""
+        for fluid_state in self.fluid_states:
+            for c in fluid_state.velocity.components:
+                c.zero_()
+            fluid_state.pressure.zero_()
+            fluid_state.pressure_increment.zero_()
+            fluid_state.has_tendency.zero_()
+        self._initial_fields()
+
+    def _zero_force(self):
+        for c in self.force.components:
+            c.zero_()
+
+    def _fluid_step(self, current, following):
+        """One fluid step current -> following, in the order of the module doc."""
+        s, m, dt = self.state, self.model, self.fluid_dt
+        self.dem.record_block()  # P1
+        wp.launch(ck.drum_speed_to_walls, dim=1, device=self.device,
+                  inputs=[s.drum_drive, s.step_counter, m.dt], outputs=[self.solver.wall_angular_velocity])
+        self._mixture_into(following)  # P2: alpha, rho^{n+1}, mu^{n+1}
+        self.force_to_spheres(current)  # P2: u^n to the spheres' velocity after their contacts
+        self.solver.check_stability(state=current, dt=dt)
+        self.solver.advance_momentum(state_in=current, state_out=following, dt=dt)  # F1: u~
+        self.force_to_drum(following)  # B, on u~
+        self.solver.project(state_in=current, state_out=following, dt=dt)  # F2
+        self.rigidify(following)  # P3
+
+    def _apply(self, fluid_state):
+        self.ib.apply_force(velocity=fluid_state.velocity, force=self.force, density=fluid_state.density,
+                            dt=self.fluid_dt)
+
+    def _volume_force(self, fluid_state, velocity, angular_velocity):
+        """Drive the solid share of every face inside a sphere to the given rigid motion."""
+        self._zero_force()
+        self.ib.add_volume_force(velocity=fluid_state.velocity, density=fluid_state.density,
+                                 position=self.state.position, radius=self.model.particle_radius,
+                                 sphere_velocity=velocity, sphere_angular_velocity=angular_velocity,
+                                 dt=self.fluid_dt, force=self.force)
+        self._apply(fluid_state)
+
+    def _marker_force(self, fluid_state, markers):
+        """Drive the fluid share of the faces around `markers` to their target velocity."""
+        ib = self.ib
+        ib.interpolate(velocity=fluid_state.velocity, markers=markers, wall_omega=self.solver.wall_angular_velocity)
+        ib.compute_marker_force(markers=markers, density=self.fluid_density, dt=self.fluid_dt)
+        self._zero_force()
+        ib.spread(markers=markers, force=self.force, fluid_only=True)
+        self._apply(fluid_state)
+
+    def force_to_spheres(self, fluid_state):
+        """P2: the predictor u~ inside and around every sphere to the sphere's rigid motion; records
+        what the markers gave the liquid (the spheres take it back in rigidify)."""
+        if self.sphere_markers is None:
+            return
+        s = self.state
+        self._volume_force(fluid_state, s.velocity, s.angular_velocity)
+        self.ib.update_markers(markers=self.sphere_markers, position=s.position, velocity=s.velocity,
+                               angular_velocity=s.angular_velocity)
+        self._marker_force(fluid_state, self.sphere_markers)
+        self._marker_reaction()
+
+    def rigidify(self, fluid_state):
+        """P3: each sphere moves with the rigid motion of the momentum inside it (less its markers'
+        reaction), and its interior is blended to that motion."""
+        if self.sphere_markers is None:
+            return
+        s, ib = self.state, self.ib
+        ib.fit_rigid_motion(velocity=fluid_state.velocity, density=fluid_state.density, position=s.position,
+                            radius=self.model.particle_radius,
+                            reaction=(self.reaction_force, self.reaction_torque, self.fluid_dt))
+        wp.copy(s.velocity, ib.rigid_velocity)
+        wp.copy(s.angular_velocity, ib.rigid_angular_velocity)
+        self._volume_force(fluid_state, s.velocity, s.angular_velocity)
+
+    def force_to_drum(self, fluid_state):
+        """B: the drum's body outside the cylinder turns rigidly (volume part), and the cylinder's
+        markers drive the liquid's share of the faces they straddle to Omega x r (marker part)."""
+        for axis, (fraction, u) in enumerate(zip(self.drum_fraction.components, fluid_state.velocity.components)):
+            wp.launch(ck.drive_drum_body, dim=fraction.shape, device=self.device,
+                      inputs=[axis, self.ib._grid, fraction, self.solver.wall_angular_velocity], outputs=[u])
+        self.ib.update_markers(markers=self.drum_markers, wall_omega=self.solver.wall_angular_velocity)
+        self._marker_force(fluid_state, self.drum_markers)
+
+    def _marker_reaction(self):
+        """Force and torque each sphere's markers delivered: F_m dV_m times the spread's landed share,
+        the delta-weighted (1 - alpha) at the marker (interpolating the share with the same wall
+        folding as the spread, so the sum is exactly what the faces received)."""
+        ib, markers = self.ib, self.sphere_markers
+        for solid, share in zip(ib.solid_fraction.components, self.fluid_share.components):
+            wp.launch(ck.fluid_fraction, dim=solid.shape, inputs=[solid], outputs=[share], device=self.device)
+        ib.interpolate(velocity=self.fluid_share, markers=markers, wall_omega=self.static_walls)
+        self.reaction_force.zero_()
+        self.reaction_torque.zero_()
+        wp.launch(ck.marker_reaction_per_body, dim=markers.count, device=self.device,
+                  inputs=[markers.body, markers.offset, markers.force, markers.weight, markers.velocity],
+                  outputs=[self.reaction_force, self.reaction_torque])
+
+    def record_block(self):
+        a, b = self.fluid_states
+        self._fluid_step(a, b)
+        self._fluid_step(b, a)
+
+    # -- driving (the DEMStepper interface Simulation uses) -------------------------------------------
+
+    def capture(self):
+        with wp.ScopedCapture(device=self.device) as cap:
+            self.record_block()
+        self.graph = cap.graph
+
+    def advance(self, blocks: int = 1):
+        if self.use_graph and self.graph is None:
+            self.capture()
+        for _ in range(blocks):
+            if self.use_graph:
+                wp.capture_launch(self.graph)
+            else:
+                self.record_block()
+
+    @property
+    def block_time(self) -> float:
+        return FLUID_STEPS_PER_BLOCK * self.fluid_dt
+
+    def status(self) -> dict:
+        return self.dem.status()
+
+    def contact_count(self) -> int:
+        return self.dem.contact_count()
+
+    def take_max_overlap(self) -> float:
+        return self.dem.take_max_overlap()
+
+    def time(self) -> float:
+        return self.dem.time()
+
+    def kinetic_energy(self) -> float:
+        return self.dem.kinetic_energy()
+
+    # -- liquid read-outs (host, at snapshots) -------------------------------------------------------
+
+    @property
+    def fluid(self):
+        """The liquid state after a whole block (the ping-pong is back at the first one)."""
+        return self.fluid_states[0]
+
+    def midplane_velocity(self) -> np.ndarray:
+        """Cell-centred liquid velocity on z = W/2, shape (ny, nx, 3) [m/s] (host copy)."""
+        u, v, w = self.fluid.velocity.components
+        nx, ny, nz = self.grid.shape
+        wp.launch(ck.midplane_velocity, dim=(ny, nx), device=self.device,
+                  inputs=[u, v, w, *self.midplane_layers], outputs=[self.midplane])
+        return self.midplane.numpy().copy()
+
+    def midplane_origin(self) -> np.ndarray:
+        """Position of plane entry [0, 0] [m] (the cell centre of column i = 0, row j = 0, at z = W/2)."""
+        g = self.grid
+        return np.array([g.origin[0] + 0.5 * g.spacing, g.origin[1] + 0.5 * g.spacing, 0.5 * self.cfg.drum.width])
+
+    def grid_momentum(self) -> np.ndarray:
+        """Total momentum of the mixture on the grid, sum over faces of rho_face u h^3 [kg m/s] (host;
+        for tests: the spheres' momentum is the part of it inside them)."""
+        rho = self.fluid.density.numpy().astype(np.float64)
+        h3 = self.grid.spacing**3
+        total = np.zeros(3)
+        for axis, comp in enumerate(self.fluid.velocity.components):
+            u = comp.numpy().astype(np.float64)
+            pad = [(1, 1) if a == axis else (0, 0) for a in range(3)]
+            r = np.pad(rho, pad, mode="edge")
+            sl_lo = [slice(None)] * 3
+            sl_hi = [slice(None)] * 3
+            sl_lo[axis] = slice(0, -1)
+            sl_hi[axis] = slice(1, None)
+            face_rho = 0.5 * (r[tuple(sl_lo)] + r[tuple(sl_hi)])
+            total[axis] = float(np.sum(face_rho * u)) * h3
+        return total
+
+    def pressure_stats(self):
+        return self.solver.pressure.stats()
+
+
+def liquid_substeps(cfg: Config, dem_dt_max: float, fluid_dt: float) -> int:
+    """Even number of DEM substeps filling one fluid step with a step no larger than dem_dt_max."""
+    n = math.ceil(fluid_dt / dem_dt_max - 1e-9)
+    return n + (n % 2)
