@@ -20,6 +20,8 @@ import time
 import numpy as np
 import warp as wp
 
+from bench_common import emit  # noqa: E402  (a sibling script module)
+
 from warp_tumbler.config import config_from_dict, config_to_dict, load_config
 from warp_tumbler.simulation import Simulation
 
@@ -36,12 +38,6 @@ def timed_blocks(sim: Simulation, blocks: int) -> float:
     return time.perf_counter() - t0
 
 
-def emit(result: dict, out: str | None):
-    line = json.dumps(result)
-    print("RESULT " + line, flush=True)
-    if out:
-        with open(out, "a") as f:
-            f.write(line + "\n")
 
 
 def bench_drum(args):

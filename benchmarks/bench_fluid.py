@@ -23,7 +23,6 @@ Prints one JSON line per case ('RESULT {...}'); --out appends them to a JSON-lin
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import pathlib
 import sys
@@ -31,6 +30,8 @@ import time
 
 import numpy as np
 import warp as wp
+
+from bench_common import emit  # noqa: E402  (a sibling script module)
 
 from warp_tumbler.fluid import FaceField, FluidGrid, FluidModel, FluidSolver, PressureOptions
 
@@ -40,12 +41,6 @@ import bench_pressure as bp  # noqa: E402
 import fluid_helpers as fh  # noqa: E402
 
 
-def emit(result: dict, out: str | None):
-    line = json.dumps(result)
-    print("RESULT " + line, flush=True)
-    if out:
-        with open(out, "a") as f:
-            f.write(line + "\n")
 
 
 def timed(device, fn, repeats: int) -> float:

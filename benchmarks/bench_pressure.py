@@ -32,6 +32,8 @@ import time
 import numpy as np
 import warp as wp
 
+from bench_common import emit  # noqa: E402  (a sibling script module)
+
 from warp_tumbler.fluid import FluidGrid, FluidModel, FluidSolver, PressureOptions, PressureSolver
 
 DRUM_DIAMETER = 0.1794  # [m]
@@ -180,7 +182,7 @@ class TimedSolve:
 
 
 def floor_estimate(grid: FluidGrid, levels: list) -> dict:
-    """Bytes and graph nodes per iteration, from the kernels' reads and writes (docs/BENCHMARKS-fluid.md)."""
+    """Bytes and graph nodes per iteration, from the kernels' reads and writes (docs/BENCHMARKS.md (liquid solver))."""
     cells = grid.cell_count
     # Jacobi-PCG: update_direction (r, diag, p -> p) 16 B, apply_operator_dot (p, 3 beta -> q) 20 B,
     # update_solution (x8, p, q, r, diag -> x8, r) 36 B; replace_residual and the scalar kernel ~0
@@ -204,12 +206,6 @@ def floor_estimate(grid: FluidGrid, levels: list) -> dict:
     )
 
 
-def emit(result: dict, out: str | None):
-    line = json.dumps(result)
-    print("RESULT " + line, flush=True)
-    if out:
-        with open(out, "a") as f:
-            f.write(line + "\n")
 
 
 def bench_solves(args):

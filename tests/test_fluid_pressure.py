@@ -67,7 +67,7 @@ def test_poisson_second_order_across_density_jump(ratio, method, device):
     32^3: measured 2.00 for both ratios (and 2.00 again to 64^3). The solve's 1e-6 is far below the
     ~1e-3 discretisation error. (Ratio 1000 uses Jacobi-PCG: trilinear prolongation across a sharp
     1000-fold jump makes the geometric MG preconditioner weak there, 70-170 iterations; see
-    docs/BENCHMARKS-fluid.md. The oil ratio uses MG-PCG.)
+    docs/BENCHMARKS.md (liquid solver). The oil ratio uses MG-PCG.)
     """
     errors = []
     for n in (16, 32):

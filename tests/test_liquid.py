@@ -9,6 +9,7 @@ import pytest
 
 from warp_tumbler.cli import main
 from warp_tumbler.config import config_from_dict, load_config
+from warp_tumbler.drag import haberman_factor, terminal_speed_in_tube
 from warp_tumbler.simulation import Simulation
 
 
@@ -124,24 +125,6 @@ def test_oil_scenes_plan_whole_steps():
         assert plan.snapshot_interval == pytest.approx(cfg.output.snapshot_interval, rel=1e-6)
 
 
-def haberman_factor(x):
-    """Drag on a sphere on the axis of a tube, over Stokes drag, at radius ratio x = r/R (DESIGN.md sec. 5)."""
-    f = -2.1050 * x + 2.0865 * x**3 - 1.7068 * x**5 + 0.72603 * x**6
-    return (1.0 - 0.75857 * x**5) / (1.0 + f)
-
-
-def terminal_speed(*, diameter, tube_radius, rho_p, rho_f, mu, g):
-    """Settling speed where weight less buoyancy equals the Schiller-Naumann drag times the Haberman
-    wall factor (the wall factor is Stokes'; at Re ~ 0.5 the inertial correction is 7%)."""
-    r = 0.5 * diameter
-    weight = (rho_p - rho_f) * g * 4.0 / 3.0 * np.pi * r**3
-    speed = 0.01
-    for _ in range(100):
-        reynolds = rho_f * speed * diameter / mu
-        speed = weight / (6.0 * np.pi * mu * r * haberman_factor(r / tube_radius) * (1.0 + 0.15 * reynolds**0.687))
-    return speed
-
-
 def test_sphere_settles_at_the_drag_law_speed_in_a_tube(device):
     """A glass sphere released on the axis of the drum, with gravity along the axis, so the drum is a
     tube (r/R = 1/4, Haberman factor 1.98) closed by the end plates. Expected terminal speed 0.0356
@@ -164,8 +147,9 @@ def test_sphere_settles_at_the_drag_law_speed_in_a_tube(device):
     snaps = []
     sim.run(on_snapshot=snaps.append)
     speeds = np.array([-s["velocity"][0, 2] for s in snaps])
-    expected = terminal_speed(diameter=d, tube_radius=tube_radius, rho_p=2490.0, rho_f=rho_f, mu=mu, g=g)
-    assert expected == pytest.approx(0.0356, rel=0.01)
+    expected = terminal_speed_in_tube(diameter=d, tube_radius=tube_radius, particle_density=2490.0,
+                                      fluid_density=rho_f, viscosity=mu, gravity=g)
+    assert expected == pytest.approx(0.0356, rel=0.01) and haberman_factor(0.25) == pytest.approx(1.979, rel=1e-3)
     assert 0.68 * expected < speeds[-1] < 0.80 * expected
     assert np.ptp(speeds[-4:]) < 0.02 * speeds[-1]
     # it stayed on the axis

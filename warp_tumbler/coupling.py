@@ -28,7 +28,7 @@ from warp_tumbler.fluid import FaceField, FluidGrid, FluidModel, FluidSolver, Pr
 from warp_tumbler.kernels import coupling as ck
 from warp_tumbler.markers import CouplingOptions, ImmersedBoundary, MarkerSet, disc_rectangle_area
 from warp_tumbler.model import Model, State
-from warp_tumbler.stepper import DEMStepper
+from warp_tumbler.stepper import DEMStepper, GraphStepper
 
 FLUID_STEPS_PER_BLOCK = 2  # the two liquid states ping-pong
 
@@ -50,7 +50,7 @@ def fluid_grid_for(cfg: Config) -> FluidGrid:
                               cells_across_width=cells_across_width, margin_cells=liquid.margin_cells)
 
 
-class LiquidStepper:
+class LiquidStepper(GraphStepper):
     """Advances spheres and liquid together by blocks of two fluid steps (see the module doc).
 
     Exposes what Simulation uses of a DEMStepper (advance, block_time, time, status, contact_count,
@@ -68,7 +68,6 @@ class LiquidStepper:
         self.substeps_per_fluid_step = substeps_per_fluid_step
         self.substeps = FLUID_STEPS_PER_BLOCK * substeps_per_fluid_step
         self.use_graph = use_graph
-        self.graph = None
         # P1: the DEM adds contact forces only; gravity acts on the mixture in the liquid solve
         self.dem = DEMStepper(model, state, substeps=substeps_per_fluid_step, use_graph=False, gravity=(0.0, 0.0, 0.0))
 
@@ -226,21 +225,7 @@ class LiquidStepper:
         self._fluid_step(a, b)
         self._fluid_step(b, a)
 
-    # -- driving (the DEMStepper interface Simulation uses) -------------------------------------------
-
-    def capture(self):
-        with wp.ScopedCapture(device=self.device) as cap:
-            self.record_block()
-        self.graph = cap.graph
-
-    def advance(self, blocks: int = 1):
-        if self.use_graph and self.graph is None:
-            self.capture()
-        for _ in range(blocks):
-            if self.use_graph:
-                wp.capture_launch(self.graph)
-            else:
-                self.record_block()
+    # -- the rest of the DEMStepper interface Simulation uses ---------------------------------------
 
     @property
     def block_time(self) -> float:

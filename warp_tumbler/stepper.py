@@ -42,7 +42,33 @@ def cell_capacity(model: Model) -> int:
     return int(max(8, per_axis**3))
 
 
-class DEMStepper:
+class GraphStepper:
+    """Replays `record_block` (the launches of one block) as a captured graph, or issues it eagerly."""
+
+    device: str
+    use_graph: bool
+    graph = None
+
+    def record_block(self):
+        raise NotImplementedError
+
+    def capture(self):
+        with wp.ScopedCapture(device=self.device) as cap:
+            self.record_block()
+        self.graph = cap.graph
+
+    def advance(self, blocks: int = 1):
+        """Advance by `blocks` blocks; launches only, no host synchronisation."""
+        if self.use_graph and self.graph is None:
+            self.capture()
+        for _ in range(blocks):
+            if self.use_graph:
+                wp.capture_launch(self.graph)
+            else:
+                self.record_block()
+
+
+class DEMStepper(GraphStepper):
     """Advances a State by blocks of DEM substeps (contact forces, walls, gravity, integration)."""
 
     def __init__(self, model: Model, state: State, *, substeps: int, use_graph: bool = True,
@@ -65,7 +91,6 @@ class DEMStepper:
         self.scratch_count = wp.zeros(n, dtype=wp.int32, device=self.device)
         self.scratch_spring = wp.zeros((k, n), dtype=wp.vec3, device=self.device)
         self.contact_total = wp.zeros(1, dtype=wp.int32, device=self.device)
-        self.graph = None
         self.use_graph = use_graph
         self.rebuild_neighbours()
 
@@ -110,23 +135,6 @@ class DEMStepper:
             self._substep(k, forward=(k % 2 == 0))
         wp.launch(dem_kernels.advance_step_counter, dim=1, device=self.device,
                   inputs=[self.state.step_counter, self.substeps])
-
-    # -- driving --------------------------------------------------------------------------------
-
-    def capture(self):
-        with wp.ScopedCapture(device=self.device) as cap:
-            self.record_block()
-        self.graph = cap.graph
-
-    def advance(self, blocks: int = 1):
-        """Advance by `blocks` blocks; launches only, no host synchronisation."""
-        if self.use_graph and self.graph is None:
-            self.capture()
-        for _ in range(blocks):
-            if self.use_graph:
-                wp.capture_launch(self.graph)
-            else:
-                self.record_block()
 
     @property
     def block_time(self) -> float:

@@ -1,0 +1,14 @@
+"""What every benchmark script shares: one JSON line per case, printed and optionally appended."""
+
+from __future__ import annotations
+
+import json
+
+
+def emit(result: dict, out: str | None):
+    """Print `result` as 'RESULT {...}' and append it to the JSON-lines file `out` if given."""
+    line = json.dumps(result)
+    print("RESULT " + line, flush=True)
+    if out:
+        with open(out, "a") as f:
+            f.write(line + "\n")
