@@ -32,7 +32,7 @@ force, and nothing reads or writes outside the arrays.
 
 import warp as wp
 
-from .grid import Grid, is_wall_face, unit, wall_tangential_velocity
+from .grid import Grid, face_value, is_wall_face, unit, wall_tangential_velocity
 
 wp.set_module_options({"enable_backward": False})
 
@@ -307,16 +307,6 @@ def apply_face_force(axis: int, n: wp.vec3i, dt: float, density: Array3, force: 
 
 
 @wp.func
-def face_entry(u: Array3, v: Array3, w: Array3, axis: int, q: wp.vec3i) -> float:
-    """Entry q of the ``axis`` member of a face-field triple (velocity, divisor, ...)."""
-    if axis == 0:
-        return u[q[0], q[1], q[2]]
-    if axis == 1:
-        return v[q[0], q[1], q[2]]
-    return w[q[0], q[1], q[2]]
-
-
-@wp.func
 def as_vec3d(v: wp.vec3) -> wp.vec3d:
     return wp.vec3d(wp.float64(v[0]), wp.float64(v[1]), wp.float64(v[2]))
 
@@ -363,9 +353,9 @@ def accumulate_rigid_moments(
         for axis in range(3):
             q, d, alpha = sphere_entry_fraction(grid, rule, axis, sphere_position[s], sphere_radius[s], local)
             if alpha > 0.0:
-                alpha = alpha / face_entry(divisor_x, divisor_y, divisor_z, axis, q)
+                alpha = alpha / face_value(divisor_x, divisor_y, divisor_z, axis, q)
                 weight = alpha * face_density(density, grid.shape, axis, q) * h3
-                value = face_entry(u, v, w, axis, q)
+                value = face_value(u, v, w, axis, q)
                 e = unit(axis)
                 # a rotation Omega about the centre moves this face at Omega . c
                 c = wp.cross(d, wp.vec3(float(e[0]), float(e[1]), float(e[2])))

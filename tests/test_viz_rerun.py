@@ -299,3 +299,21 @@ def test_spawn_without_a_display_is_refused(monkeypatch):
     monkeypatch.setattr("warp_tumbler.viz.rerun_logger.viewer_listening", lambda url, timeout=1.0: False)
     with pytest.raises(UserError, match="no display.*--rerun save FILE.rrd"):
         open_recording(RerunTarget(mode="spawn"), recording_name="x")
+
+
+def test_simulate_streams_a_real_liquid_run(tmp_path, device):
+    """`simulate test_liquid_tiny --rerun save`: the mid-plane image (one pixel per liquid cell) and
+    the pressure series are logged at every snapshot, equal to what the run file holds."""
+    out, rrd = tmp_path / "liquid.h5", tmp_path / "liquid.rrd"
+    assert main(["simulate", "test_liquid_tiny", "--device", device, "--out", str(out), "--quiet",
+                 "--rerun", "save", str(rrd)]) == 0
+    with h5py.File(out, "r") as f:
+        time = f["snapshots/time"][:]
+        _, ny, nx, _ = f["snapshots/liquid_velocity_midplane"].shape
+        iterations = f["snapshots/pressure_iterations"][:]
+    recording = Recording(rrd)
+    times, formats = recording.temporal(paths.LIQUID_SPEED, "Image:format")
+    np.testing.assert_allclose(times, time, atol=1e-9)
+    assert all((f[0]["width"], f[0]["height"]) == (nx, ny) for f in formats)
+    np.testing.assert_array_equal(recording.scalars(paths.PRESSURE_ITERATIONS)[1], iterations)
+    assert recording.views()[paths.MIDPLANE] == "2D"

@@ -95,7 +95,9 @@ def scene_from_simulation(sim) -> LoggedScene:
                        particle_inertia=np.asarray(model.particle_inertia_host, dtype=np.float64),
                        drum_radius=cfg.drum.radius, drum_width=cfg.drum.width,
                        angular_velocity=cfg.drum.angular_velocity, gravity=tuple(cfg.scene.gravity),
-                       dem_dt=sim.plan.dt)
+                       dem_dt=sim.plan.dt,
+                       liquid_slice=(SliceGrid(origin=tuple(sim.stepper.midplane_origin()),
+                                               spacing=float(sim.stepper.grid.spacing)) if cfg.is_liquid else None))
 
 
 def layout_for(scene: LoggedScene):
