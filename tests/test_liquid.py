@@ -129,8 +129,8 @@ def test_sphere_settles_at_the_drag_law_speed_in_a_tube(device):
     """A glass sphere released on the axis of the drum, with gravity along the axis, so the drum is a
     tube (r/R = 1/4, Haberman factor 1.98) closed by the end plates. Expected terminal speed 0.0356
     m/s (Re 0.49). The diffuse interface makes the sphere hydrodynamically larger by ~0.3 h (larger
-    Stokes drag and wall factor): measured 0.0263 m/s at d/h = 4 (-26%), 0.0304 at d/h = 6 (-15%), 0.0330 at d/h = 8 (-7.4%)
-    (docs/BENCHMARKS.md). At this test's d/h = 4 it must settle 20-32% slower than the law, steadily
+    Stokes drag and wall factor): measured 0.0263 m/s at d/h = 4 (-26%), 0.0304 at d/h = 6 (-15%),
+    0.0330 at d/h = 8 (-7.4%) (docs/BENCHMARKS.md). At this test's d/h = 4 it must settle 20-32% slower than the law, steadily
     (its speed constant to 2% over the last 0.15 s)."""
     d, rho_f, mu, g = 0.006, 919.0, 0.4, 9.81
     tube_radius, length = 2.0 * d, 6.0 * d
