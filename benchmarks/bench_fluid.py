@@ -149,7 +149,7 @@ def main(argv=None):
     parser.add_argument("--sizes", type=int, nargs="+", default=[16, 32, 64])
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_ERROR  # no banner or per-module compile lines
     wp.init()
     if args.device is None:
         args.device = "cuda:0" if wp.is_cuda_available() else "cpu"

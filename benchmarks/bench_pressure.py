@@ -303,7 +303,7 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_ERROR  # no banner or per-module compile lines
     wp.init()
     if args.device is None:
         args.device = "cuda:0" if wp.is_cuda_available() else "cpu"

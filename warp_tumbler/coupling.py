@@ -66,7 +66,6 @@ class LiquidStepper(GraphStepper):
         self.device = model.device
         self.fluid_dt = float(fluid_dt)
         self.substeps_per_fluid_step = substeps_per_fluid_step
-        self.substeps = FLUID_STEPS_PER_BLOCK * substeps_per_fluid_step
         self.use_graph = use_graph
         # P1: the DEM adds contact forces only; gravity acts on the mixture in the liquid solve
         self.dem = DEMStepper(model, state, substeps=substeps_per_fluid_step, use_graph=False, gravity=(0.0, 0.0, 0.0))
@@ -99,7 +98,6 @@ class LiquidStepper(GraphStepper):
                                           for a, name in enumerate("xyz")})
         self.reaction_force = wp.zeros(model.particle_count, dtype=wp.vec3, device=self.device)
         self.reaction_torque = wp.zeros(model.particle_count, dtype=wp.vec3, device=self.device)
-        self.static_walls = wp.zeros(2, dtype=wp.float32, device=self.device)
         nx, ny, nz = self.grid.shape
         self.midplane = wp.zeros((ny, nx, 3), dtype=wp.float32, device=self.device)
         # the plane z = W/2: through cell centres if nz is odd, else between layers nz/2 - 1 and nz/2
@@ -213,7 +211,7 @@ class LiquidStepper(GraphStepper):
         ib, markers = self.ib, self.sphere_markers
         for solid, share in zip(ib.solid_fraction.components, self.fluid_share.components):
             wp.launch(ck.fluid_fraction, dim=solid.shape, inputs=[solid], outputs=[share], device=self.device)
-        ib.interpolate(velocity=self.fluid_share, markers=markers, wall_omega=self.static_walls)
+        ib.interpolate(velocity=self.fluid_share, markers=markers)  # walls at rest: ghosts mirror the share
         self.reaction_force.zero_()
         self.reaction_torque.zero_()
         wp.launch(ck.marker_reaction_per_body, dim=markers.count, device=self.device,
@@ -288,7 +286,7 @@ class LiquidStepper(GraphStepper):
         return self.solver.pressure.stats()
 
 
-def liquid_substeps(cfg: Config, dem_dt_max: float, fluid_dt: float) -> int:
+def liquid_substeps(dem_dt_max: float, fluid_dt: float) -> int:
     """Even number of DEM substeps filling one fluid step with a step no larger than dem_dt_max."""
     n = math.ceil(fluid_dt / dem_dt_max - 1e-9)
     return n + (n % 2)

@@ -107,9 +107,8 @@ class RunWriter:
         g = self.file.require_group("checkpoint")
         g.attrs["time"] = float("nan")
         g.attrs["written"] = np.int64(0)
-        for name, (shape, dtype) in checkpoint_fields.items():
-            self._checkpoint = getattr(self, "_checkpoint", {})
-            self._checkpoint[name] = g.create_dataset(name, shape=tuple(shape), dtype=dtype)
+        self._checkpoint = {name: g.create_dataset(name, shape=tuple(shape), dtype=dtype)
+                            for name, (shape, dtype) in checkpoint_fields.items()}
 
     def write_checkpoint(self, values: dict, *, time: float):
         """Overwrite /checkpoint with the full state at `time` [s] and flush."""

@@ -62,7 +62,7 @@ def plan_run(cfg: Config, duration: float | None = None) -> RunPlan:
 
         blocks_per_snapshot = math.ceil(interval / (FLUID_STEPS_PER_BLOCK * cfg.liquid.time_step) - 1e-9)
         fluid_dt = interval / (FLUID_STEPS_PER_BLOCK * blocks_per_snapshot)
-        substeps = liquid_substeps(cfg, dt_max, fluid_dt)
+        substeps = liquid_substeps(dt_max, fluid_dt)
         dt = float(np.float32(fluid_dt / substeps))
         if dt > dt_max:
             substeps += 2
@@ -178,7 +178,7 @@ class Simulation:
         status = self.stepper.status()
         if status["nonfinite"]:
             raise SimulationError(f"non-finite sphere position or velocity while {during}: the DEM step is "
-                                  "unstable (lower [contact] steps_per_contact_time is too coarse, or stiffness too high)")
+                                  "unstable ([contact] steps_per_contact_time too low, or stiffness too high)")
         if status["neighbour_overflow"]:
             raise SimulationError(f"a sphere had more than [neighbours] max_per_particle = "
                                   f"{self.model.max_neighbours} partners within the skin while {during}; raise it")
