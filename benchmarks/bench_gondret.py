@@ -21,6 +21,7 @@ import warp as wp
 from bench_common import emit  # noqa: E402  (a sibling script module)
 
 from warp_tumbler.bounce import GONDRET_CASES, STEEL_RESTITUTION, BounceSetup, experimental_restitution_ratio, run_bounce
+from warp_tumbler.simulation import SimulationError
 
 
 def main(argv=None):
@@ -79,7 +80,15 @@ def main(argv=None):
             setup = BounceSetup(cells_per_diameter=args.cells_per_diameter, lubrication=lubrication,
                                 tube_diameters=args.tube_diameters, speed_margin=args.speed_margin,
                                 overrides=overrides)
-            r = run_bounce(case, setup, device=device)
+            try:
+                r = run_bounce(case, setup, device=device)
+            except SimulationError as e:  # one case past its fluid step's limits: report it, run the rest
+                print(f"{case.name}: lubrication {'on ' if lubrication else 'off'} failed: {e} "
+                      f"(the fluid step assumes liquid speeds up to --speed-margin {args.speed_margin:g} x U)", flush=True)
+                emit({"bench": "gondret", "device": device_name, "case": case.name, "lubrication": lubrication,
+                      "cells_per_diameter": args.cells_per_diameter, "overrides": overrides,
+                      "speed_margin": args.speed_margin, "error": str(e)}, args.out)
+                continue
             measured_ratio = r.restitution_ratio
             print(f"{case.name}: lubrication {'on ' if lubrication else 'off'} grid {r.grid_shape} fluid dt "
                   f"{r.fluid_dt:.3g} s, St {r.stokes:.1f} (case {case.stokes:g}), e/e_dry {measured_ratio:.3f} "

@@ -13,7 +13,7 @@
 #            film's liquid leave the gap faster than 1.6 U)
 # then `warp-tumbler analyze` on the oil runs. Default PARTS="gondret oil5": about 5 minutes.
 # The 2 rpm pair (~5 min): PARTS=oil2. The seed protocol (one turn + 10 s): OIL5="22 12 600", one run
-# per call. Both modes of a pair use the same scene and fluid step (OIL_TIME_STEP, the shipped 4e-4 s).
+# per call. Both modes of a pair use the same scene and fluid step (OIL_TIME_STEP, the shipped 2e-4 s).
 # Run from the repository root after `source /tmp/devwarp/use.sh`; text results go to $OUT (the run
 # files stay in $RUNS: their mid-plane records are too large to bring back).
 set -uo pipefail
@@ -23,7 +23,7 @@ mkdir -p "$OUT" "$RUNS"
 cd "$(dirname "$0")/.."
 PARTS=${PARTS:-"gondret oil5"}
 CPD=${GONDRET_CPD:-8}
-DT=${OIL_TIME_STEP:-4.0e-4}
+DT=${OIL_TIME_STEP:-2.0e-4}
 OIL5=${OIL5:-"4.5 1.5 85"}
 OIL2=${OIL2:-"8.0 3.5 135"}
 nvidia-smi --query-gpu=name,clocks.sm,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
