@@ -6,6 +6,7 @@
 #   dem_large    100k and 1M spheres
 #   pressure     bench_pressure solves + profile (fused and separate MG layouts on the same card)
 #   snapshots    air_5rpm recorded through `simulate`, synchronous vs asynchronous read-out
+#   repeat       test_liquid_tiny twice synchronous and once asynchronous: what differs run to run (readout_repeat.py)
 #   consistency  CPU-GPU (the dry fill at four times and a tiny liquid drum) of `warp-tumbler bench`
 #   liquid       the oil tumbler's speed and phase split (bench_liquid, 0.5 s)
 #   oil          the full oil_5rpm scene (one turn + 10 s recorded) and `warp-tumbler analyze` on it
@@ -60,6 +61,10 @@ fi
 if has snapshots; then
   timeout 120 python3 benchmarks/bench_snapshots.py --scene air_5rpm --window 2.0 --device cuda:0 --rounds 2 \
     --out "$OUT/snapshots.jsonl" 2>&1 | grep -v '^RESULT' | tail -4
+fi
+if has repeat; then
+  timeout 90 python3 benchmarks/readout_repeat.py test_liquid_tiny --duration 0.04 --device cuda:0 2>&1 | tail -30 \
+    | tee "$OUT/readout_repeat.txt"
 fi
 if has consistency; then
   timeout 90 warp-tumbler bench --suite consistency --device cuda:0 --reference .bench/consistency_ref_cpu.npz \

@@ -12,11 +12,8 @@ from dem_helpers import simulate_with_a_kick
 
 from warp_tumbler.cli import main
 from warp_tumbler.config import builtin_scene_path, load_config
+from warp_tumbler.output import dataset_difference, run_file_contents
 from warp_tumbler.simulation import Simulation
-
-# what differs between two runs of one scene whatever the read-out: wall clocks and provenance
-VOLATILE_DATASETS = ("snapshots/wall_time", "checkpoint/progress/wall_time", "checkpoint_spare/progress/wall_time")
-VOLATILE_ROOT_ATTRS = ("created", "pid", "command", "wall_time")
 
 
 def scene_file(tmp_path, name: str, output_lines: str, duration: float | None = None):
@@ -28,36 +25,21 @@ def scene_file(tmp_path, name: str, output_lines: str, duration: float | None = 
     return path
 
 
-def file_contents(path) -> tuple[dict, dict]:
-    """(dataset name -> raw bytes and dtype, object name -> attrs) of a run file, volatile ones left out."""
-    datasets, attrs = {}, {}
-    with h5py.File(path, "r") as f:
-        attrs["/"] = {k: v for k, v in f.attrs.items() if k not in VOLATILE_ROOT_ATTRS}
-
-        def visit(name, obj):
-            attrs[name] = {k: (v.tobytes() if isinstance(v, np.ndarray) else v) for k, v in obj.attrs.items()}
-            if isinstance(obj, h5py.Dataset) and name not in VOLATILE_DATASETS:
-                data = obj[()]
-                datasets[name] = (data.tobytes() if isinstance(data, np.ndarray) else data, obj.dtype, obj.shape)
-
-        f.visititems(visit)
-    return datasets, attrs
-
-
 def assert_same_within_atomic_rounding(name, sync, asynchronous):
     """On a GPU the liquid's marker spreading adds with atomics in no fixed order, so two runs of
     one liquid scene differ by rounding whatever the read-out (the DEM's sums are ordered and
     repeat bit for bit). Allowed: 1e-4 of the field's largest magnitude, ~100x the CPU-GPU
     difference of this scene over 0.04 s (docs/BENCHMARKS.md, consistency: 1.5e-6 d in position,
-    1.9e-5 m/s in the mid-plane), and one pressure iteration."""
-    (a, dtype, shape), (b, dtype_b, shape_b) = sync, asynchronous
-    assert (dtype, shape) == (dtype_b, shape_b), name
-    if not isinstance(a, bytes) or dtype.kind not in "fiu":
-        assert a == b, name
+    1.9e-5 m/s in the mid-plane), and one pressure iteration. Open (H200, 2026-12-13): on CUDA the
+    liquid case fails here, checkpoint/dem/angular_velocity off by 0.26 of 4.7 rad/s after 0.04 s;
+    whether two synchronous runs differ as much is what benchmarks/readout_repeat.py measures."""
+    difference = dataset_difference(sync, asynchronous)
+    if difference is None:
+        assert sync[0] == asynchronous[0], name
         return
-    a, b = (np.frombuffer(v, dtype=dtype).astype(np.float64) for v in (a, b))
-    allowed = 1.0 if dtype.kind in "iu" else 1e-4 * max(float(np.abs(a).max(initial=0.0)), 1e-30)
-    assert np.abs(a - b).max(initial=0.0) <= allowed, name
+    largest_change, largest = difference
+    allowed = 1.0 if sync[1].kind in "iu" else 1e-4 * max(largest, 1e-30)
+    assert largest_change <= allowed, name
 
 
 @pytest.mark.parametrize("scene, lines, duration", [
@@ -80,7 +62,7 @@ def test_async_and_sync_readout_write_the_same_file(tmp_path, monkeypatch, devic
         finished_at.append([])
         out = tmp_path / f"{mode}.h5"
         assert main(["simulate", str(path), "--device", device, "--out", str(out), "--quiet", "--readout", mode]) == 0
-        contents[mode] = file_contents(out)
+        contents[mode] = run_file_contents(out)
     plan = Simulation(load_config(str(path)), device=device).plan
     slots = list(range(plan.last_snapshot + 1))
     assert finished_at[0] == slots  # synchronous: every slot waited for before the next is launched

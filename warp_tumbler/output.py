@@ -345,6 +345,40 @@ class RunWriter:
         self.file = None
 
 
+# what differs between two runs of one scene whatever else: wall clocks and provenance
+VOLATILE_DATASETS = ("snapshots/wall_time", "checkpoint/progress/wall_time", "checkpoint_spare/progress/wall_time")
+VOLATILE_ROOT_ATTRS = ("created", "pid", "command", "wall_time")
+
+
+def run_file_contents(path: str | Path) -> tuple[dict, dict]:
+    """(dataset name -> (raw bytes or value, dtype, shape), object name -> attrs) of a run file, the
+    volatile ones left out: two runs of one scene compare with ==."""
+    datasets, attrs = {}, {}
+    with h5py.File(path, "r") as f:
+        attrs["/"] = {k: v for k, v in f.attrs.items() if k not in VOLATILE_ROOT_ATTRS}
+
+        def visit(name, obj):
+            attrs[name] = {k: (v.tobytes() if isinstance(v, np.ndarray) else v) for k, v in obj.attrs.items()}
+            if isinstance(obj, h5py.Dataset) and name not in VOLATILE_DATASETS:
+                data = obj[()]
+                datasets[name] = (data.tobytes() if isinstance(data, np.ndarray) else data, obj.dtype, obj.shape)
+
+        f.visititems(visit)
+    return datasets, attrs
+
+
+def dataset_difference(a: tuple, b: tuple) -> tuple[float, float] | None:
+    """(max |a - b|, max |a|) of two numeric entries of run_file_contents; None where the entry is
+    not numeric (compare those with ==). Raises ValueError on a dtype or shape mismatch."""
+    (x, dtype, shape), (y, dtype_b, shape_b) = a, b
+    if (dtype, shape) != (dtype_b, shape_b):
+        raise ValueError(f"dtype/shape {dtype}{shape} against {dtype_b}{shape_b}")
+    if not isinstance(x, bytes) or dtype.kind not in "fiu":
+        return None
+    x, y = (np.frombuffer(v, dtype=dtype).astype(np.float64) for v in (x, y))
+    return float(np.abs(x - y).max(initial=0.0)), float(np.abs(x).max(initial=0.0))
+
+
 def resolved_json(cfg_dict: dict) -> str:
     return json.dumps(cfg_dict, indent=1, sort_keys=True)
 
