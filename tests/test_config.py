@@ -21,6 +21,17 @@ def test_shipped_scenes_load(name):
     assert name in builtin_scene_names()
 
 
+@pytest.mark.parametrize("name", [n for n in builtin_scene_names() if n.startswith("oil_")])
+def test_oil_scenes_leave_the_advection_check_room_for_avalanches(name):
+    """The device checks dt <= 2 nu_min / |u|^2 every fluid step, nu_min = mu_oil / rho_glass being
+    the mixture's inside a bead (kernels/grid.py stability_limits). At the former 0.4 ms the first
+    avalanche of oil_5rpm tripped it (beads at ~0.4 m/s, H200, 2026-12-13), so a shipped oil scene's
+    step must let beads reach 0.5 m/s."""
+    cfg = load_config(name)
+    nu_min = cfg.liquid.dynamic_viscosity / cfg.particles.density
+    assert cfg.liquid.time_step <= 2.0 * nu_min / 0.5**2
+
+
 @pytest.mark.parametrize("rpm", [2, 5, 20])
 def test_seed_scenes_have_the_seed_numbers(rpm):
     """Drum, beads and friction of DESIGN.md sec. 1; recording after one turn, 300 snapshots at 30/s."""
