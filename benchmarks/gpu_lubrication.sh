@@ -4,16 +4,17 @@
 #   gondret  the five Gondret et al. (2002) bounces at d/h = GONDRET_CPD (8), lubrication on and off
 #            (bench_gondret.py; ~2-3 min, St 742 last and dearest)
 #   oil5     the oil drum at 5 rpm, lubrication on and off, on a shortened recording (OIL5 = duration,
-#            record_start, timeout per run [s]; the oil tumbler runs at ~0.07 sim-s per wall s on an
-#            H200, so 4.5 s simulated is ~75 s, the bed reaching its angle by ~1.5 s)
+#            record_start, timeout per run [s]; the oil tumbler runs at ~0.038 sim-s per wall s on an
+#            H200 at the scenes' 0.2 ms step, so 4.5 s simulated is ~120 s, the bed reaching its
+#            angle by ~1.5 s and its first avalanche at ~2.7 s)
 #   oil2     the same at 2 rpm (OIL2; the bed needs ~3.5 s to reach its static angle, so ~8 s and more)
 #   gondretcure  the same five bounces with the near-contact cure (bench_gondret.py --cure: [liquid]
 #            exclusion_gap_cells = 2, hydrodynamics_in_contact = false), then with the exclusion alone,
 #            lubrication on and off (~2 x the gondret part; speed margin 2.2: the exclusion lets the
 #            film's liquid leave the gap faster than 1.6 U)
-# then `warp-tumbler analyze` on the oil runs. Default PARTS="gondret oil5": about 5 minutes.
-# The 2 rpm pair (~5 min): PARTS=oil2. The seed protocol (one turn + 10 s): OIL5="22 12 600", one run
-# per call. Both modes of a pair use the same scene and fluid step (OIL_TIME_STEP, the shipped 2e-4 s).
+# then `warp-tumbler analyze` on the oil runs. Default PARTS="gondret oil5": about 7 minutes.
+# The 2 rpm pair (~8 min, its own call): PARTS=oil2. The seed protocol (one turn + 10 s, ~10 min per
+# 5 rpm run) needs more than one call: `simulate --resume`. Both modes of a pair use the same scene and fluid step (OIL_TIME_STEP, the shipped 2e-4 s).
 # Run from the repository root after `source /tmp/devwarp/use.sh`; text results go to $OUT (the run
 # files stay in $RUNS: their mid-plane records are too large to bring back).
 set -uo pipefail
@@ -24,8 +25,8 @@ cd "$(dirname "$0")/.."
 PARTS=${PARTS:-"gondret oil5"}
 CPD=${GONDRET_CPD:-8}
 DT=${OIL_TIME_STEP:-2.0e-4}
-OIL5=${OIL5:-"4.5 1.5 85"}
-OIL2=${OIL2:-"8.0 3.5 135"}
+OIL5=${OIL5:-"4.5 1.5 150"}
+OIL2=${OIL2:-"8.0 3.5 260"}
 nvidia-smi --query-gpu=name,clocks.sm,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 if [[ " $PARTS " == *" gondret "* ]]; then
   timeout "${GONDRET_TIMEOUT:-150}" python3 benchmarks/bench_gondret.py --cells-per-diameter "$CPD" --lubrication both \
