@@ -80,14 +80,15 @@ def main(argv=None):
             setup = BounceSetup(cells_per_diameter=args.cells_per_diameter, lubrication=lubrication,
                                 tube_diameters=args.tube_diameters, speed_margin=args.speed_margin,
                                 overrides=overrides)
+            record = {"bench": "gondret", "device": device_name, "case": case.name, "lubrication": lubrication,
+                      "cells_per_diameter": args.cells_per_diameter, "tube_diameters": args.tube_diameters,
+                      "speed_margin": args.speed_margin, "overrides": overrides}
             try:
                 r = run_bounce(case, setup, device=device)
             except SimulationError as e:  # one case past its fluid step's limits: report it, run the rest
                 print(f"{case.name}: lubrication {'on ' if lubrication else 'off'} failed: {e} "
                       f"(the fluid step assumes liquid speeds up to --speed-margin {args.speed_margin:g} x U)", flush=True)
-                emit({"bench": "gondret", "device": device_name, "case": case.name, "lubrication": lubrication,
-                      "cells_per_diameter": args.cells_per_diameter, "overrides": overrides,
-                      "speed_margin": args.speed_margin, "error": str(e)}, args.out)
+                emit({**record, "error": str(e)}, args.out)
                 continue
             measured_ratio = r.restitution_ratio
             print(f"{case.name}: lubrication {'on ' if lubrication else 'off'} grid {r.grid_shape} fluid dt "
@@ -99,9 +100,7 @@ def main(argv=None):
                   f"{f'met the wall at {r.contact_speed:.3g} m/s' if r.touched else 'did not reach the wall'}, "
                   f"{r.simulated_time * 1e3:.1f} ms simulated "
                   f"in {r.wall_time:.1f} s", flush=True)
-            emit({"bench": "gondret", "device": device_name, "case": case.name, "lubrication": lubrication,
-                  "cells_per_diameter": args.cells_per_diameter, "tube_diameters": args.tube_diameters,
-                  "overrides": overrides, "grid": list(r.grid_shape), "fluid_dt": r.fluid_dt, "dem_dt": r.dem_dt,
+            emit({**record, "grid": list(r.grid_shape), "fluid_dt": r.fluid_dt, "dem_dt": r.dem_dt,
                   "stokes_case": case.stokes, "stokes_measured": r.stokes, "impact_speed": r.impact_speed,
                   "impact_speed_case": case.impact_speed, "rebound_speed": r.rebound_speed, "touched": r.touched, "contact_speed": r.contact_speed,
                   "speed_at_two_cells": r.speed_at_two_cells, "rebound_gap": r.rebound_gap,

@@ -14,7 +14,8 @@
 #            film's liquid leave the gap faster than 1.6 U)
 # then `warp-tumbler analyze` on the oil runs. Default PARTS="gondret oil5": about 7 minutes.
 # The 2 rpm pair (~8 min, its own call): PARTS=oil2. The seed protocol (one turn + 10 s, ~10 min per
-# 5 rpm run) needs more than one call: `simulate --resume`. Both modes of a pair use the same scene and fluid step (OIL_TIME_STEP, the shipped 2e-4 s).
+# 5 rpm run) needs more than one call: `simulate --resume`. Both modes of a pair use the same scene and
+# fluid step: the scene's own (configs/oil_*rpm_lubrication.toml) unless OIL_TIME_STEP is set.
 # Run from the repository root after `source /tmp/devwarp/use.sh`; text results go to $OUT (the run
 # files stay in $RUNS: their mid-plane records are too large to bring back).
 set -uo pipefail
@@ -24,7 +25,7 @@ mkdir -p "$OUT" "$RUNS"
 cd "$(dirname "$0")/.."
 PARTS=${PARTS:-"gondret oil5"}
 CPD=${GONDRET_CPD:-8}
-DT=${OIL_TIME_STEP:-2.0e-4}
+DT=${OIL_TIME_STEP:-}  # empty: the scene's own time_step
 OIL5=${OIL5:-"4.5 1.5 150"}
 OIL2=${OIL2:-"8.0 3.5 260"}
 nvidia-smi --query-gpu=name,clocks.sm,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
@@ -40,17 +41,18 @@ if [[ " $PARTS " == *" gondretcure "* ]]; then
   done
 fi
 oil_pair() {  # rpm duration record_start timeout
-  local rpm=$1 duration=$2 record=$3 limit=$4 mode enabled scene start
+  local rpm=$1 duration=$2 record=$3 limit=$4 mode enabled scene step start
   for mode in on off; do
     scene="$RUNS/oil_${rpm}rpm_lubrication_${mode}.toml"
     enabled=true; [ "$mode" = off ] && enabled=false
     sed -e "s/^name = .*/name = \"oil_${rpm}rpm_lubrication_${mode}\"/" -e "s/^duration = .*/duration = $duration/" \
-        -e "s/^record_start = .*/record_start = $record/" -e "s/^time_step = .*/time_step = $DT/" \
+        -e "s/^record_start = .*/record_start = $record/" ${DT:+-e "s/^time_step = .*/time_step = $DT/"} \
         -e "s/^enabled = .*/enabled = $enabled/" "configs/oil_${rpm}rpm_lubrication.toml" > "$scene"
+    step=$(sed -n 's/^time_step = \([^ ]*\).*/\1/p' "$scene")
     start=$(date +%s)
     timeout -s INT -k 15 "$limit" python3 -m warp_tumbler.cli simulate "$scene" --device cuda:0 --overwrite --quiet \
       --out "$RUNS/oil_${rpm}rpm_lubrication_${mode}.h5" >> "$OUT/oil_log.txt" 2>&1
-    echo "oil ${rpm} rpm lubrication ${mode}: exit $?, ${duration} s asked (recording from ${record} s, fluid dt $DT), $(( $(date +%s) - start )) s wall" \
+    echo "oil ${rpm} rpm lubrication ${mode}: exit $?, ${duration} s asked (recording from ${record} s, fluid dt $step), $(( $(date +%s) - start )) s wall" \
       | tee -a "$OUT/oil_log.txt"
   done
 }

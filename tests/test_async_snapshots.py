@@ -33,6 +33,7 @@ def assert_same_within_atomic_rounding(name, sync, asynchronous):
     1.9e-5 m/s in the mid-plane), and one pressure iteration. Open (H200, 2026-12-13): on CUDA the
     liquid case fails here, checkpoint/dem/angular_velocity off by 0.26 of 4.7 rad/s after 0.04 s;
     whether two synchronous runs differ as much is what benchmarks/readout_repeat.py measures."""
+    assert sync[1:] == asynchronous[1:], name  # dtype and shape
     difference = dataset_difference(sync, asynchronous)
     if difference is None:
         assert sync[0] == asynchronous[0], name
