@@ -10,8 +10,8 @@
 #   oil2     the same at 2 rpm (OIL2; the bed needs ~3.5 s to reach its static angle, so ~8 s and more)
 #   gondretcure  the same five bounces with the near-contact cure (bench_gondret.py --cure: [liquid]
 #            exclusion_gap_cells = 2, hydrodynamics_in_contact = false), then with the exclusion alone,
-#            lubrication on and off (~2 x the gondret part; speed margin 2.2: the exclusion lets the
-#            film's liquid leave the gap faster than 1.6 U)
+#            lubrication on and off (~2 x the gondret part; speed margin 3, unmeasured: the exclusion lets
+#            the film's liquid leave the gap faster than the default margin's 2.5 U)
 # then `warp-tumbler analyze` on the oil runs. Default PARTS="gondret oil5": about 7 minutes.
 # The 2 rpm pair (~8 min, its own call): PARTS=oil2. The seed protocol (one turn + 10 s, ~10 min per
 # 5 rpm run) needs more than one call: `simulate --resume`. Both modes of a pair use the same scene and
@@ -36,7 +36,7 @@ fi
 if [[ " $PARTS " == *" gondretcure "* ]]; then
   for cure in "--cure" "--exclusion-gap-cells 2"; do
     timeout "${GONDRET_TIMEOUT:-150}" python3 benchmarks/bench_gondret.py --cells-per-diameter "$CPD" --lubrication both \
-      $cure --speed-margin 2.2 --device cuda:0 --out "$OUT/gondret_cure.jsonl" 2>&1 | grep -v '^RESULT' \
+      $cure --speed-margin 3.0 --device cuda:0 --out "$OUT/gondret_cure.jsonl" 2>&1 | grep -v '^RESULT' \
       | tee -a "$OUT/gondret_cure.txt"
   done
 fi

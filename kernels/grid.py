@@ -304,17 +304,16 @@ def divergence(u: Array3, v: Array3, w: Array3, h: float, div: Array3):
 
 # slots of the float32 reduction buffer filled by stability_extrema
 EXT_SPEED_SUM = wp.constant(0)  # max over cells of |u| + |v| + |w| (face maxima) [m/s]
-EXT_SPEED_SQ = wp.constant(1)  # max over cells of u^2 + v^2 + w^2 (face maxima) [m^2/s^2]
+EXT_ADVECTION = wp.constant(1)  # max over cells of (sum over axes of the faces' largest liquid-share x u^2) / (mu/rho) [1/s]
 EXT_RHO_MIN = wp.constant(2)  # [kg/m^3]
 EXT_MU_MAX = wp.constant(3)  # [Pa s]
-EXT_NU_MIN = wp.constant(4)  # min over cells of mu/rho [m^2/s]
-EXT_NONFINITE = wp.constant(5)  # 1 if some face velocity, density or viscosity is NaN or Inf
-EXTREMA_COUNT = 6
+EXT_NONFINITE = wp.constant(4)  # 1 if some face velocity, density or viscosity is NaN or Inf
+EXTREMA_COUNT = 5
 
 # slots of the float32 limits record written by stability_limits
 LIM_DT_CFL = wp.constant(0)  # C h / max(|u|+|v|+|w|) [s]
 LIM_DT_VISCOUS = wp.constant(1)  # rho_min h^2 / (6 mu_max) [s]
-LIM_DT_ADVECTION = wp.constant(2)  # 2 nu_min / max|u|^2 [s]
+LIM_DT_ADVECTION = wp.constant(2)  # 2 / max over cells of (1 - alpha) |u|^2 / nu [s]
 LIM_WORST_RATIO = wp.constant(3)  # largest dt / limit seen since the record was reset (sticky)
 LIM_VIOLATIONS = wp.constant(4)  # number of checks that found dt above a limit (sticky)
 LIM_NONFINITE = wp.constant(5)  # number of checks that found a NaN or Inf (sticky)
@@ -323,17 +322,39 @@ LIMITS_COUNT = 6
 BIG = wp.constant(3.0e38)
 
 
+@wp.func
+def liquid_speed_squared(velocity: Array3, forced: Array3, weighted: int, i: int, j: int, k: int,
+                         i1: int, j1: int, k1: int):
+    """The larger of a cell's two faces' u^2 along one axis, each times the face's liquid share
+    1 - alpha when weighted (alpha: the share the forcing resets to rigid motion every step)."""
+    low = velocity[i, j, k] * velocity[i, j, k]
+    high = velocity[i1, j1, k1] * velocity[i1, j1, k1]
+    if weighted != 0:
+        low = low * (1.0 - forced[i, j, k])
+        high = high * (1.0 - forced[i1, j1, k1])
+    return wp.max(low, high)
+
+
 @wp.kernel
-def stability_extrema(stride: int, n: wp.vec3i, u: Array3, v: Array3, w: Array3, rho: Array3, mu: Array3, extrema: wp.array(dtype=wp.float32)):
+def stability_extrema(stride: int, n: wp.vec3i, u: Array3, v: Array3, w: Array3, rho: Array3, mu: Array3,
+                      weighted: int, forced_u: Array3, forced_v: Array3, forced_w: Array3,
+                      extrema: wp.array(dtype=wp.float32)):
     """Block-reduced speed, density and viscosity extrema over all cells (launched tiled, grid stride),
-    and whether any of them is NaN or Inf (which the extrema themselves would not show)."""
+    and whether any of them is NaN or Inf (which the extrema themselves would not show).
+
+    The central-advection measure is local, max over cells of |u|^2 / nu_cell (forward Euler with
+    central differences grows a mode where dt > 2 nu / |u|^2, von Neumann, in that cell's liquid).
+    With `weighted`, each face's u^2 counts with its liquid share 1 - alpha (forced_*: alpha per
+    face): inside a sphere or the drum's body the forcing resets the velocity to rigid motion every
+    step, so no mode grows there (docs/notes/advection_limit.md: solid cells moving 10 times past
+    their own limit stayed bounded), and a bead's nu, 2.7 times below the oil's, no longer sets the
+    oil drum's step. Unweighted pass any arrays as forced_* (they are not read)."""
     block, lane = wp.tid()
     nonfinite = float(0.0)
     speed_sum = float(0.0)
-    speed_sq = float(0.0)
+    advection = float(0.0)
     rho_min = BIG
     mu_max = float(0.0)
-    nu_min = BIG
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
         i = index // (n[1] * n[2])
         j = (index // n[2]) % n[1]
@@ -342,36 +363,36 @@ def stability_extrema(stride: int, n: wp.vec3i, u: Array3, v: Array3, w: Array3,
         sv = wp.max(wp.abs(v[i, j, k]), wp.abs(v[i, j + 1, k]))
         sw = wp.max(wp.abs(w[i, j, k]), wp.abs(w[i, j, k + 1]))
         speed_sum = wp.max(speed_sum, su + sv + sw)
-        speed_sq = wp.max(speed_sq, su * su + sv * sv + sw * sw)
+        liquid_sq = (liquid_speed_squared(u, forced_u, weighted, i, j, k, i + 1, j, k)
+                     + liquid_speed_squared(v, forced_v, weighted, i, j, k, i, j + 1, k)
+                     + liquid_speed_squared(w, forced_w, weighted, i, j, k, i, j, k + 1))
+        if liquid_sq > 0.0:
+            advection = wp.max(advection, liquid_sq * rho[i, j, k] / mu[i, j, k])  # mu = 0: inf, no step passes
         rho_min = wp.min(rho_min, rho[i, j, k])
         mu_max = wp.max(mu_max, mu[i, j, k])
-        nu_min = wp.min(nu_min, mu[i, j, k] / rho[i, j, k])
         # a sum is NaN or Inf if any term is (max() may drop a NaN)
         total = u[i, j, k] + u[i + 1, j, k] + v[i, j, k] + v[i, j + 1, k] + w[i, j, k] + w[i, j, k + 1]
         if not wp.isfinite(total + rho[i, j, k] + mu[i, j, k]):
             nonfinite = 1.0
     nonfinite = wp.tile_max(wp.tile(nonfinite))[0]
     speed_sum = wp.tile_max(wp.tile(speed_sum))[0]
-    speed_sq = wp.tile_max(wp.tile(speed_sq))[0]
+    advection = wp.tile_max(wp.tile(advection))[0]
     rho_min = wp.tile_min(wp.tile(rho_min))[0]
     mu_max = wp.tile_max(wp.tile(mu_max))[0]
-    nu_min = wp.tile_min(wp.tile(nu_min))[0]
     if lane == 0:
         wp.atomic_max(extrema, EXT_NONFINITE, nonfinite)
         wp.atomic_max(extrema, EXT_SPEED_SUM, speed_sum)
-        wp.atomic_max(extrema, EXT_SPEED_SQ, speed_sq)
+        wp.atomic_max(extrema, EXT_ADVECTION, advection)
         wp.atomic_min(extrema, EXT_RHO_MIN, rho_min)
         wp.atomic_max(extrema, EXT_MU_MAX, mu_max)
-        wp.atomic_min(extrema, EXT_NU_MIN, nu_min)
 
 
 @wp.func
 def reset_extrema(extrema: wp.array(dtype=wp.float32)):
     extrema[EXT_SPEED_SUM] = 0.0
-    extrema[EXT_SPEED_SQ] = 0.0
+    extrema[EXT_ADVECTION] = 0.0
     extrema[EXT_RHO_MIN] = BIG
     extrema[EXT_MU_MAX] = 0.0
-    extrema[EXT_NU_MIN] = BIG
     extrema[EXT_NONFINITE] = 0.0
 
 
@@ -386,8 +407,8 @@ def stability_limits(h: float, dt: float, cfl: float, extrema: wp.array(dtype=wp
     if extrema[EXT_MU_MAX] > 0.0:
         dt_viscous = extrema[EXT_RHO_MIN] * h * h / (6.0 * extrema[EXT_MU_MAX])
     dt_advection = BIG
-    if extrema[EXT_SPEED_SQ] > 0.0:
-        dt_advection = 2.0 * extrema[EXT_NU_MIN] / extrema[EXT_SPEED_SQ]
+    if extrema[EXT_ADVECTION] > 0.0:
+        dt_advection = 2.0 / extrema[EXT_ADVECTION]
     limits[LIM_DT_CFL] = dt_cfl
     limits[LIM_DT_VISCOUS] = dt_viscous
     limits[LIM_DT_ADVECTION] = dt_advection

@@ -23,13 +23,12 @@ def test_shipped_scenes_load(name):
 
 @pytest.mark.parametrize("name", [n for n in builtin_scene_names() if n.startswith("oil_")])
 def test_oil_scenes_leave_the_advection_check_room_for_avalanches(name):
-    """The device checks dt <= 2 nu_min / |u|^2 every fluid step, nu_min = mu_oil / rho_glass being
-    the mixture's inside a bead (kernels/grid.py stability_limits). At the former 0.4 ms the first
-    avalanche of oil_5rpm tripped it (beads at ~0.4 m/s, H200, 2026-12-13), so a shipped oil scene's
-    step must let beads reach 0.5 m/s."""
+    """The device checks dt <= 2 nu / |u|^2 every fluid step over the liquid's share of the grid
+    (kernels/grid.py stability_extrema; the beads' interiors, reset to rigid motion every step, do
+    not count). The liquid next to an avalanche moves with the beads (~0.4 m/s in oil_5rpm, H200,
+    2026-12-13), so a shipped oil scene's step must let the liquid reach 0.5 m/s."""
     cfg = load_config(name)
-    nu_min = cfg.liquid.dynamic_viscosity / cfg.particles.density
-    assert cfg.liquid.time_step <= 2.0 * nu_min / 0.5**2
+    assert cfg.liquid.time_step <= 2.0 * cfg.liquid.kinematic_viscosity / 0.5**2
 
 
 @pytest.mark.parametrize("rpm", [2, 5, 20])

@@ -180,9 +180,9 @@ def test_stratified_liquid_stays_at_rest(device):
 
 def test_stability_limits_reported_and_enforced(device):
     """check_stability computes the three limits on the device: CFL C h / max(|u|+|v|+|w|),
-    viscous rho_min h^2 / (6 mu_max), central advection 2 nu_min / max|u|^2 (values checked against
-    the formulas to float32 precision); a dt above any of them is recorded and raise_if_unstable
-    raises, a dt below is not."""
+    viscous rho_min h^2 / (6 mu_max), central advection 2 / max over cells of |u|^2 / nu_cell (values
+    checked against the formulas to float32 precision); a dt above any of them is recorded and
+    raise_if_unstable raises, a dt below is not."""
     grid = FluidGrid(shape=(8, 8, 8), spacing=0.01)
     solver = FluidSolver(FluidModel(grid=grid, cfl_number=0.5), device=device)
     rho = np.full(grid.shape, 919.0)
@@ -195,7 +195,8 @@ def test_stability_limits_reported_and_enforced(device):
     state.velocity.x.assign(u)
     dt_cfl = 0.5 * 0.01 / 0.5
     dt_viscous = 919.0 * 0.01**2 / (6.0 * 0.2)
-    dt_advection = 2.0 * (0.064 / 2490.0) / 0.25
+    # local: the face's two cells are liquid (nu = 0.064 / 919); the dense slab at x = 0 is at rest
+    dt_advection = 2.0 * (0.064 / 919.0) / 0.25
     solver.check_stability(state=state, dt=1e-5)
     report = solver.raise_if_unstable()
     assert report.dt_cfl == pytest.approx(dt_cfl, rel=1e-6)
@@ -206,6 +207,35 @@ def test_stability_limits_reported_and_enforced(device):
     with pytest.raises(FluidStabilityError):
         solver.raise_if_unstable()
     assert solver.stability().worst_ratio == pytest.approx(1.5, rel=1e-5)
+
+
+def test_advection_limit_counts_only_the_liquid_share_of_a_face(device):
+    """With a forced fraction alpha per face (the share a forcing resets to rigid motion every
+    step), the central-advection limit counts each face's u^2 times 1 - alpha: a face three
+    quarters inside a sphere moving at 0.5 m/s gives 4 times the liquid's limit, a fully solid
+    face none, while CFL still sees the solid's speed. The same face unweighted gives the liquid's
+    2 nu / u^2."""
+    grid = FluidGrid(shape=(8, 8, 8), spacing=0.01)
+    solver = FluidSolver(FluidModel(grid=grid, cfl_number=0.5), device=device)
+    state = solver.state(density=919.0, viscosity=0.064)
+    u = np.zeros(grid.face_shape(0), np.float32)
+    u[4, 3, 3] = 0.5
+    state.velocity.x.assign(u)
+    liquid_limit = 2.0 * (0.064 / 919.0) / 0.25
+    forced = FaceField.zeros(grid, device=device)
+    for alpha, expected in ((0.0, liquid_limit), (0.75, 4.0 * liquid_limit), (1.0, None)):
+        fraction = np.zeros(grid.face_shape(0), np.float32)
+        fraction[4, 3, 3] = alpha
+        forced.x.assign(fraction)
+        solver.check_stability(state=state, dt=1e-5, forced_fraction=forced)
+        report = solver.stability()
+        if expected is None:
+            assert report.dt_advection > 1e30  # no liquid moves: no limit
+        else:
+            assert report.dt_advection == pytest.approx(expected, rel=1e-6)
+        assert report.dt_cfl == pytest.approx(0.5 * 0.01 / 0.5, rel=1e-6)
+    solver.check_stability(state=state, dt=1e-5)
+    assert solver.stability().dt_advection == pytest.approx(liquid_limit, rel=1e-6)
 
 
 @pytest.mark.parametrize("scheme", ["euler", "ab2"])

@@ -79,9 +79,9 @@ def drum_liquid_scene(*, count, rpm, nu, time_step, duration, particle_density=2
 
 def explicit_step_limit(cfg) -> float:
     """The smallest explicit limit on the fluid step known before a run [s] (DESIGN.md sec. 3):
-    viscous rho_min h^2 / (6 mu), and CFL C h / (|u| + |v|) and central advection 2 nu_min / |u|^2
-    at the drum's rigid rotation out to the grid's corners (nu_min = mu / rho_max: the mixture
-    inside a sphere has the liquid's mu and the solid's rho)."""
+    viscous rho_min h^2 / (6 mu), CFL C h / (|u| + |v|) at the drum's rigid rotation out to the
+    grid's corners, and central advection 2 nu / |u|^2 of the liquid at the drum's wall (the device
+    counts the liquid's share of each face only: the drum body and the beads are forced rigid)."""
     liquid, grid = cfg.liquid, fluid_grid_for(cfg)
     h = grid.spacing
     rho = (liquid.density, cfg.particles.density if cfg.particles.count else liquid.density)
@@ -91,7 +91,7 @@ def explicit_step_limit(cfg) -> float:
     if omega > 0.0:
         half_x, half_y = 0.5 * grid.shape[0] * h, 0.5 * grid.shape[1] * h
         limits.append(liquid.cfl_number * h / (omega * (half_x + half_y)))
-        limits.append(2.0 * (mu / max(rho)) / (omega**2 * (half_x**2 + half_y**2)))
+        limits.append(2.0 * (mu / liquid.density) / (omega * cfg.drum.radius) ** 2)
     return min(limits)
 
 
@@ -421,19 +421,19 @@ def test_sphere_on_the_turning_drum_wall_in_liquid_stays_inside(device):
 @pytest.mark.parametrize("viscosity", [7.0e-4, 7.0e-6])
 def test_liquid_drum_ten_times_more_and_less_viscous_than_oil_is_stable(device, viscosity):
     """test_liquid_tiny (12 beads of 6 mm in a 40 mm drum, 30 rpm, d/h = 4) with nu = 7e-4 and
-    7e-6 m^2/s. The scene chooses its step: 0.8 of the smallest explicit limit known in advance
-    (viscous rho_min h^2/(6 mu) = 0.54 ms binds at 7e-4; central advection 2 nu_min/|u|^2 at
-    the drum's rotation = 0.48 ms binds at 7e-6, cell Reynolds number Omega R h / nu = 13; both
-    below the scene's own 1 ms). Bounds: the run completes (no flag, no limit exceeded on the device:
-    worst dt/limit < 1, measured 0.78 / 0.74), the pressure solves converge, beads and liquid inside
-    the cylinder never faster than 1.2 Omega R (a bed turning with its drum at Froude number 0.02;
-    measured 0.86 / 0.87 and 0.99 / 1.01), no overlap reaches 1% d and none escape."""
+    7e-6 m^2/s. The scene chooses its step: its own 1 ms, or 0.8 of the smallest explicit limit
+    known in advance where that is shorter (viscous rho_min h^2/(6 mu) = 0.54 ms binds at 7e-4;
+    at 7e-6 the smallest, central advection 2 nu/(Omega R)^2 of the liquid at the wall, is 3.5 ms,
+    so the 1 ms step runs at cell Reynolds number Omega R h / nu = 13). Bounds: the run completes
+    (no flag, no limit exceeded on the device: worst dt/limit < 1, measured 0.78 at 0.43 ms / 0.44 at 1 ms), the pressure
+    solves converge, beads and liquid inside the cylinder never faster than 1.2 Omega R (a bed
+    turning with its drum at Froude number 0.02; measured 0.86 / 0.99 and 0.89 / 1.02), no overlap reaches 1% d and
+    none escape."""
     cfg = load_config("test_liquid_tiny", {"liquid.kinematic_viscosity": viscosity, "run.duration": 0.1,
                                            "output.snapshot_interval": 0.02})
-    assert explicit_step_limit(cfg) < cfg.liquid.time_step  # the scene's own 1 ms is too long at both
+    time_step = min(cfg.liquid.time_step, 0.8 * explicit_step_limit(cfg))
     cfg = load_config("test_liquid_tiny", {"liquid.kinematic_viscosity": viscosity, "run.duration": 0.1,
-                                           "output.snapshot_interval": 0.02,
-                                           "liquid.time_step": 0.8 * explicit_step_limit(cfg)})
+                                           "output.snapshot_interval": 0.02, "liquid.time_step": time_step})
     sim, snapshots = run_scene(cfg, device)
     report = sim.stepper.solver.stability()
     assert report.violations == 0 and report.worst_ratio < 1.0

@@ -98,6 +98,9 @@ def test_liquid_run_file_has_the_midplane_and_solver_record(tmp_path, device):
         assert np.isfinite(plane[:]).all() and np.abs(plane[-1]).max() > 0.0
         assert (s["pressure_iterations"][1:] > 0).all()
         assert (s["pressure_residual"][1:] <= cfg.liquid.pressure_tolerance).all()
+        # the run's worst fluid dt / limit so far: sticky, so never falling; a finished run stayed below 1
+        ratio = s["fluid_worst_step_ratio"][1:]
+        assert (np.diff(ratio) >= 0.0).all() and 0.0 < ratio[-1] < 1.0
         # the full state at the end: every DEM and liquid array, at the last snapshot's time
         c = f["checkpoint"]
         assert c.attrs["written"] == 1 and c.attrs["time"] == pytest.approx(s["time"][-1])

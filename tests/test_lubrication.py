@@ -297,9 +297,10 @@ def test_no_rebound_below_stokes_10_in_liquid(device):
     """Gondret's St = 27 case (6 mm steel in 0.1 Pa s oil) with the oil 3.5 times more viscous, St = 7.5:
     driven at 0.52 m/s to a gap of d/2, then free, d/h = 4 (28 x 28 x 20 cells). With lubrication the
     sphere does not rebound (experiment: none below St ~ 10; measured U_out = 0) and meets the wall
-    at 1.3 mm/s; without it the coarse grid lets it meet the wall at 54 mm/s and rebound (U_out =
-    4% of U_in, e/e_dry = 0.04). Bounds: bounce vs no bounce at 1% of U_in, and the contact speed
-    with lubrication below a fifth of the one without (measured 1/40)."""
+    at 9.8 mm/s; without it the coarse grid lets it meet the wall at 0.28 m/s and rebound (U_out =
+    7% of U_in, e/e_dry = 0.07). Bounds: bounce vs no bounce at 1% of U_in, and the contact speed
+    with lubrication below a fifth of the one without (measured 1/29). Fluid step 0.41 ms, 0.8 of
+    the liquid's advection limit at 2.5 U (BounceSetup)."""
     from warp_tumbler.bounce import GONDRET_CASES, BounceSetup, run_bounce
 
     base = GONDRET_CASES[0]
@@ -314,13 +315,15 @@ def test_no_rebound_below_stokes_10_in_liquid(device):
 
 
 @pytest.mark.xfail(strict=True, reason="d/h = 4 over-damps the last cell before the wall: measured "
-                   "e/e_dry 0.0004 with lubrication, 0.002 without, against 0.27 (docs/VALIDATION.md)")
+                   "e/e_dry 0.056 with lubrication, 0.13 without, against 0.27 (docs/VALIDATION.md)")
 def test_gondret_stokes_27_rebounds_at_coarse_resolution(device):
     """Gondret's St = 27 case at d/h = 4 should rebound (experiment e/e_dry ~ exp(-35/27) = 0.27).
-    It does not: the diffuse sphere (~0.3 h larger to the liquid) squeezes the cells next to the
-    plate, and the grid alone brakes it from 0.51 to ~0.05 m/s within half a cell of the wall, far
-    more than the whole physical film would (~0.1 m/s); lubrication only adds to that (at d/h = 6:
-    0.036 with, 0.11 without). Bound: e/e_dry > 0.1."""
+    It does not: the diffuse sphere (larger to the liquid than it is) squeezes the cells next to the
+    plate, and the grid alone brakes it from 0.51 to 0.16 m/s at contact, more than the whole
+    physical film would (~0.1 m/s of the 0.51); lubrication adds to that (0.11 m/s at contact).
+    Measured at the fluid step of 0.8 of the liquid's advection limit at 2.5 U (0.099 ms); at the
+    former step, bound by the sphere's nu (0.030 ms), the sphere braked to ~0.05 m/s and e/e_dry was
+    0.0004: the coupling's step dependence (docs/COUPLING.md). Bound: e/e_dry > 0.1."""
     from warp_tumbler.bounce import GONDRET_CASES, BounceSetup, run_bounce
 
     result = run_bounce(GONDRET_CASES[0], BounceSetup(cells_per_diameter=4.0, lubrication=True), device=device)

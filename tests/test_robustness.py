@@ -73,8 +73,8 @@ REFUSED = {
                                           "[liquid] time_step = 0.01: above the explicit viscous limit rho_min h^2 / "
                                           "(6 mu) at h = 0.0015 m = 0.00536 s; lower it, or set [liquid] "
                                           "adapt_time_step = true"),
-    # 120 rpm: rigid rotation reaches 0.41 m/s in the grid's corners, 2 nu_min / u^2 = 0.30 ms < 1 ms
-    "fluid step past the central-advection limit": ("test_liquid_tiny", [("rotation_rpm", "rotation_rpm = 120.0")],
+    # 300 rpm: the liquid by the wall moves at Omega R = 0.63 m/s, 2 nu / u^2 = 0.36 ms < 1 ms (CFL 0.51 ms)
+    "fluid step past the central-advection limit": ("test_liquid_tiny", [("rotation_rpm", "rotation_rpm = 300.0")],
                                                     "[liquid] time_step = 0.001: above the central-advection limit"),
     "record start after the end": ("test_tiny", [("[output]", "record_start = 1.0")],
                                    "[output] record_start = 1.0: after the end of the run"),
@@ -120,21 +120,23 @@ def test_given_positions_outside_or_through_each_other_are_refused(device):
 
 
 def test_fluid_step_past_the_limits_is_lowered_when_the_scene_allows(tmp_path, capsys, device):
-    """adapt_time_step = true: time_step = 10 ms is past the central-advection limit at the drum's
-    rigid rotation, 2 nu_min / u^2 with nu_min = mu / rho_glass and u = Omega |corner| over the
-    31 x 31 cells of 1.5 mm (4.84 ms, below the viscous 5.36 ms). It becomes 0.8 of that, which
-    the plan shortens to whole blocks per snapshot (2.5 ms); the run says so and finishes without
-    a stability trip on the device, which checks every fluid step."""
-    path = edited(tmp_path, "test_liquid_tiny", [("time_step", "time_step = 0.01\nadapt_time_step = true")])
+    """adapt_time_step = true, liquid 10 times less viscous than the oil (7e-6 m^2/s): time_step =
+    10 ms is past the central-advection limit of the liquid at the drum's wall, 2 nu / (Omega R)^2
+    (3.55 ms at 30 rpm, R = 20 mm; below CFL 5.13 ms over the 31 x 31 cells of 1.5 mm and viscous
+    53.6 ms). It becomes 0.8 of that, which the plan shortens to whole blocks per snapshot (2.5 ms);
+    the run says so and finishes without a stability trip on the device, which checks every fluid
+    step."""
+    path = edited(tmp_path, "test_liquid_tiny", [("time_step", "time_step = 0.01\nadapt_time_step = true"),
+                                                 ("kinematic_viscosity", "kinematic_viscosity = 7.0e-6")])
     cfg = load_config(path)
     limits = liquid_step_limits(cfg, fluid_grid_for(cfg))
-    corner = 31 * 0.0015 / 2.0
-    expected = 2.0 * (7.0e-5 * 919.0 / 2490.0) / (np.pi**2 * 2.0 * corner**2)
+    expected = 2.0 * 7.0e-6 / (np.pi * 0.02) ** 2
     assert limits["central-advection"][0] == pytest.approx(expected, rel=1e-9)
-    assert limits["explicit viscous"][0] == pytest.approx(0.0015**2 / (6.0 * 7.0e-5), rel=1e-9)
+    assert limits["explicit viscous"][0] == pytest.approx(0.0015**2 / (6.0 * 7.0e-6), rel=1e-9)
+    assert min(value for value, _ in limits.values()) == limits["central-advection"][0]
     plan = plan_run(cfg)
     assert plan.fluid_dt <= LIQUID_STEP_SAFETY * expected and plan.fluid_dt == pytest.approx(2.5e-3, rel=1e-6)
-    assert "using 0.00387 s" in plan.notes[0]
+    assert "using 0.00284 s" in plan.notes[0]
     out = tmp_path / "adapted.h5"
     assert main(["simulate", str(path), "--device", device, "--out", str(out), "--quiet", "--duration", "0.02"]) == 0
     assert "warning: [liquid] time_step = 0.01 s is above the central-advection limit" in capsys.readouterr().err

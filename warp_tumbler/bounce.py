@@ -80,7 +80,7 @@ class BounceSetup:
     release_gap: float = 0.5  # gap at which the driving stops
     max_overlap: float = 0.01  # contact stiffness chosen so that a dry impact at U overlaps this much
     advection_safety: float = 0.8  # fluid dt = this x the central-advection limit at speed_margin x U
-    speed_margin: float = 1.6  # largest liquid speed / U (measured up to ~1.4 at d/h = 8)
+    speed_margin: float = 2.5  # largest liquid speed / U: the film squeezed out of the gap (St 27, d/h 4: ~2 U)
     free_time: float = 6.0  # longest simulated time after release, in d / U
     after_contact_time: float = 1.0  # longest simulated time after the first contact, in d / U
     overrides: dict = field(default_factory=dict)  # extra scene keys, "section.key" -> value
@@ -93,10 +93,10 @@ def bounce_scene(case: GondretCase, setup: BounceSetup) -> Config:
     u = case.impact_speed
     nu = case.viscosity / case.fluid_density
     h = d / setup.cells_per_diameter
-    # the liquid step: the solver checks central advection 2 nu_min / |u|^2 with nu_min = mu / rho_p
-    # (inside the sphere; mu_p = mu_f), and the liquid near the sphere moves faster than U; CFL and
-    # the explicit viscous limit rarely bind
-    fluid_dt = min(setup.advection_safety * 2.0 * case.viscosity / rho_p / (setup.speed_margin * u) ** 2,
+    # the liquid step: the solver checks central advection 2 nu / |u|^2 over the liquid's share of
+    # the grid (the sphere's interior is forced rigid and does not count), and the liquid near the
+    # sphere moves faster than U; CFL and the explicit viscous limit rarely bind
+    fluid_dt = min(setup.advection_safety * 2.0 * nu / (setup.speed_margin * u) ** 2,
                    0.25 * h / u,
                    0.4 * case.fluid_density * h * h / (6.0 * case.viscosity))
     duration = (setup.start_gap - setup.release_gap) * d / u + setup.free_time * d / u

@@ -243,7 +243,8 @@ class LiquidStepper(GraphStepper):
             self._mixture_into(following)  # P2: alpha, rho^{n+1}, mu^{n+1}
             self.force_to_spheres(current)  # P2: u^n to the spheres' velocity after their contacts
         with self._phase("advance"):
-            self.solver.check_stability(state=current, dt=dt)
+            # alpha^{n+1} of spheres and drum body (P2 above): u^n was just forced there
+            self.solver.check_stability(state=current, dt=dt, forced_fraction=self.ib.solid_fraction)
             self.solver.advance_momentum(state_in=current, state_out=following, dt=dt)  # F1: u~
         with self._phase("forcing"):
             self.force_to_drum(following)  # B, on u~

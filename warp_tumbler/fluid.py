@@ -515,7 +515,8 @@ class StabilityReport:
     dt_viscous: float
     """rho_min h^2 / (6 mu_max)."""
     dt_advection: float
-    """2 nu_min / max over cells of |u|^2 (central advection with forward Euler)."""
+    """2 / max over cells of |u|^2 / nu_cell, each face's u^2 times its liquid share 1 - alpha where
+    a forcing holds part of the grid (central advection with forward Euler)."""
     worst_ratio: float
     """Largest dt / min(limits) seen by any check since the record was reset."""
     violations: int
@@ -653,12 +654,20 @@ class FluidSolver:
 
     # -- (c) stability --
 
-    def check_stability(self, *, state: FluidState, dt: float) -> None:
+    def check_stability(self, *, state: FluidState, dt: float, forced_fraction: FaceField | None = None) -> None:
         """Evaluate the explicit limits for a step of ``dt`` [s] from ``state`` on the device and
-        record them (read with ``stability()``; ``raise_if_unstable()`` turns a violation into an error)."""
+        record them (read with ``stability()``; ``raise_if_unstable()`` turns a violation into an error).
+
+        ``forced_fraction``: the share alpha of each face that a forcing resets to rigid motion every
+        step (spheres, the drum's body); the central-advection limit then counts each face's u^2 with
+        its liquid share 1 - alpha (kernels/grid.py stability_extrema). None: every face is liquid."""
         grid = self.model.grid
         u, v, w = state.velocity.components
-        _launch_tiled(gk.stability_extrema, grid.cell_count, [wp.vec3i(*grid.shape), u, v, w, state.density, state.viscosity, self._extrema], self.device)
+        weighted = 0 if forced_fraction is None else 1
+        forced = (u, v, w) if forced_fraction is None else forced_fraction.components
+        _launch_tiled(gk.stability_extrema, grid.cell_count,
+                      [wp.vec3i(*grid.shape), u, v, w, state.density, state.viscosity, weighted, *forced, self._extrema],
+                      self.device)
         wp.launch(
             gk.stability_limits,
             dim=1,

@@ -74,13 +74,15 @@ class RunPlan:
 def liquid_step_limits(cfg: Config, grid) -> dict[str, tuple[float, str]]:
     """The explicit limits on the fluid step that are known before a run [s], name -> (limit, how):
     the formulas of kernels/grid.py stability_limits (DESIGN.md sec. 3) with what is known in
-    advance. Viscous, rho_min h^2 / (6 mu_max), does not depend on the flow. CFL and central
-    advection are taken at the drum's rigid rotation over the grid's box (the drum's body outside
-    the cylinder turns with it), a speed every run of a turning drum reaches; faster flow is caught
-    on the device every step."""
+    advance. Viscous, rho_min h^2 / (6 mu_max), does not depend on the flow. CFL is taken at the
+    drum's rigid rotation over the grid's box (the drum's body outside the cylinder turns with
+    it), central advection at the liquid's speed by the cylinder, Omega R, with the liquid's nu
+    (the device check counts each face's u^2 with its liquid share, so the forced drum body and
+    the beads' interiors do not set it): speeds every run of a turning drum reaches; faster flow is
+    caught on the device every step."""
     liquid, h = cfg.liquid, grid.spacing
     rho_p = cfg.particles.density if cfg.particles.count else liquid.density
-    rho_min, rho_max = min(liquid.density, rho_p), max(liquid.density, rho_p)
+    rho_min = min(liquid.density, rho_p)
     mu = liquid.dynamic_viscosity  # the mixture's viscosity is the liquid's inside spheres too
     limits = {"explicit viscous": (rho_min * h * h / (6.0 * mu), f"rho_min h^2 / (6 mu) at h = {h:.4g} m")}
     omega = abs(cfg.drum.angular_velocity)
@@ -90,9 +92,9 @@ def liquid_step_limits(cfg: Config, grid) -> dict[str, tuple[float, str]]:
         speed_squared = omega**2 * (half_x**2 + half_y**2)
         limits["CFL"] = (liquid.cfl_number * h / speed_sum,
                          f"C h / (|u| + |v| + |w|) at the drum's rotation ({speed_sum:.3g} m/s at the grid's corners)")
-        limits["central-advection"] = (2.0 * (mu / rho_max) / speed_squared,
-                                       f"2 nu_min / |u|^2 at the drum's rotation ({math.sqrt(speed_squared):.3g} m/s "
-                                       "at the grid's corners)")
+        wall_speed = omega * cfg.drum.radius
+        limits["central-advection"] = (2.0 * (mu / liquid.density) / wall_speed**2,
+                                       f"2 nu / |u|^2 of the liquid at the drum's wall ({wall_speed:.3g} m/s)")
     return limits
 
 
@@ -520,11 +522,12 @@ class Simulation:
             "max_overlap": float(readout["max_overlap"].max(initial=0.0)),
         }
         if self.cfg.is_liquid:
-            from warp_tumbler.fluid import PressureSolveStats
+            from warp_tumbler.fluid import PressureSolveStats, StabilityReport
 
             stats = PressureSolveStats.from_host(readout["pressure_scalars"], readout["pressure_counters"])
             snapshot.update(liquid_velocity_midplane=readout["midplane"], pressure_iterations=stats.iterations,
-                            pressure_residual=stats.relative_residual)
+                            pressure_residual=stats.relative_residual,
+                            fluid_worst_step_ratio=StabilityReport.from_host(readout["stability_record"]).worst_ratio)
         return snapshot
 
     def checkpoint_arrays(self) -> dict:
@@ -580,6 +583,7 @@ class Simulation:
                 "origin": self.stepper.midplane_origin(), "spacing": float(self.stepper.grid.spacing)})
             fields["pressure_iterations"] = ((), "i4")
             fields["pressure_residual"] = ((), "f4")
+            fields["fluid_worst_step_ratio"] = ((), "f4")
         return fields
 
     def is_checkpoint_slot(self, k: int) -> bool:
