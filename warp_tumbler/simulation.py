@@ -89,7 +89,6 @@ def liquid_step_limits(cfg: Config, grid) -> dict[str, tuple[float, str]]:
     if omega > 0.0:
         half_x, half_y = 0.5 * grid.shape[0] * h, 0.5 * grid.shape[1] * h
         speed_sum = omega * (half_x + half_y)  # |u| + |v| of rigid rotation at the box's corners
-        speed_squared = omega**2 * (half_x**2 + half_y**2)
         limits["CFL"] = (liquid.cfl_number * h / speed_sum,
                          f"C h / (|u| + |v| + |w|) at the drum's rotation ({speed_sum:.3g} m/s at the grid's corners)")
         wall_speed = omega * cfg.drum.radius
