@@ -21,14 +21,21 @@ def test_shipped_scenes_load(name):
     assert name in builtin_scene_names()
 
 
+# the fastest liquid measured in each oil drum [m/s] (the run's worst dt/limit x 2 nu/dt, H100,
+# 2026-12-13): 5 rpm 0.52 over its whole run (22 s), 2 rpm 0.35 over 8 s, 20 rpm 0.87 within 8 s
+OIL_LIQUID_SPEED = {2.0: 0.52, 5.0: 0.52, 20.0: 0.87}
+
+
 @pytest.mark.parametrize("name", [n for n in builtin_scene_names() if n.startswith("oil_")])
-def test_oil_scenes_leave_the_advection_check_room_for_avalanches(name):
+def test_oil_scenes_leave_the_advection_check_room_for_their_flow(name):
     """The device checks dt <= 2 nu / |u|^2 every fluid step over the liquid's share of the grid
     (kernels/grid.py stability_extrema; the beads' interiors, reset to rigid motion every step, do
-    not count). The liquid next to an avalanche moves with the beads (~0.4 m/s in oil_5rpm, H200,
-    2026-12-13), so a shipped oil scene's step must let the liquid reach 0.5 m/s."""
+    not count), and a run stops where it trips. A shipped oil scene's step must let the liquid reach
+    the fastest speed measured at its drum speed (2 rpm taking 5 rpm's: its avalanches are the
+    larger) with 5% to spare: at 0.4 ms oil_20rpm tripped at t = 1.07 s, and at 0.2 ms at 8 s."""
     cfg = load_config(name)
-    assert cfg.liquid.time_step <= 2.0 * cfg.liquid.kinematic_viscosity / 0.5**2
+    speed = 1.05 * OIL_LIQUID_SPEED[cfg.drum.rotation_rpm]
+    assert cfg.liquid.time_step <= 2.0 * cfg.liquid.kinematic_viscosity / speed**2
 
 
 @pytest.mark.parametrize("rpm", [2, 5, 20])

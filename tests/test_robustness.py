@@ -194,6 +194,29 @@ def test_nonfinite_spheres_are_caught_and_located(device):
         sim.run()
 
 
+def test_a_fluid_step_past_its_limit_stops_with_the_step_that_would_pass(device):
+    """A liquid face at 3 m/s in test_liquid_tiny (its 1 ms step allows the liquid 0.37 m/s): the
+    device check records dt/limit, the flag check stops the run and names a step, 0.8 dt/worst, at
+    which the same check on the same flow passes with dt/limit 0.8."""
+    cfg = load_config("test_liquid_tiny")
+    sim = Simulation(cfg, device=device)
+    sim.settle()
+    solver, fluid = sim.stepper.solver, sim.stepper.fluid_states[0]
+    v = fluid.velocity.y.numpy().copy()
+    v[15, 15, 4] = 3.0
+    fluid.velocity.y.assign(v)
+    solver.check_stability(state=fluid, dt=sim.plan.fluid_dt)
+    worst = solver.stability().worst_ratio
+    assert worst > 1.0
+    with pytest.raises(SimulationError, match=r"lower \[liquid\] time_step to ([0-9.e-]+) s or less") as err:
+        sim.check_flags(during="testing")
+    suggested = float(re.search(r"time_step to ([0-9.e-]+) s", str(err.value)).group(1))
+    assert suggested == pytest.approx(0.8 * sim.plan.fluid_dt / worst, rel=1e-2)
+    solver.reset_stability()
+    solver.check_stability(state=fluid, dt=suggested)
+    assert solver.stability().worst_ratio == pytest.approx(0.8, rel=1e-2)
+
+
 def test_nonfinite_liquid_is_caught_and_located(device):
     """A NaN in one face of the liquid: the stability check's flag (run on the device before every
     fluid step) trips, and the host search names the field, the face and where it is."""

@@ -455,7 +455,13 @@ class Simulation:
             try:
                 self.stepper.solver.raise_if_unstable()
             except FluidStabilityError as e:
-                raise SimulationError(f"while {during}: {e}; lower [liquid] time_step") from None
+                # the sticky worst dt/limit says how much shorter the step that tripped had to be
+                worst = self.stepper.solver.stability().worst_ratio
+                hint = ""
+                if math.isfinite(worst) and worst > 1.0:
+                    hint = (f" to {LIQUID_STEP_SAFETY * self.plan.fluid_dt / worst:.3g} s or less ({LIQUID_STEP_SAFETY} of "
+                            f"the step the worst check allowed; the flow may grow faster still)")
+                raise SimulationError(f"while {during}: {e}; lower [liquid] time_step{hint}") from None
 
     def _locate_nonfinite_sphere(self, readout: dict) -> str:
         arrays = {name: readout[name] for name in ("position", "velocity", "angular_velocity")}
