@@ -243,7 +243,9 @@ class LiquidStepper(GraphStepper):
             self._mixture_into(following)  # P2: alpha, rho^{n+1}, mu^{n+1}
             self.force_to_spheres(current)  # P2: u^n to the spheres' velocity after their contacts
         with self._phase("advance"):
-            # alpha^{n+1} of spheres and drum body (P2 above): u^n was just forced there
+            # alpha^{n+1} of spheres and drum body (P2 above): u^n was just forced there. (With
+            # [liquid] exclusion_volume the cut faces near a contact are not forced, yet weighted
+            # as if they were: the opt-in near-contact experiment's check is that much looser.)
             self.solver.check_stability(state=current, dt=dt, forced_fraction=self.ib.solid_fraction)
             self.solver.advance_momentum(state_in=current, state_out=following, dt=dt)  # F1: u~
         with self._phase("forcing"):
