@@ -4,17 +4,17 @@
 #   gondret  the five Gondret et al. (2002) bounces at d/h = GONDRET_CPD (8), lubrication on and off
 #            (bench_gondret.py; ~2-3 min, St 742 last and dearest)
 #   oil5     the oil drum at 5 rpm, lubrication on and off, on a shortened recording (OIL5 = duration,
-#            record_start, timeout per run [s]; the oil tumbler runs at ~0.038 sim-s per wall s on an
-#            H200 at the scenes' 0.2 ms step, so 4.5 s simulated is ~120 s, the bed reaching its
-#            angle by ~1.5 s and its first avalanche at ~2.7 s)
+#            record_start, timeout per run [s]; at the scenes' 0.4 ms step a 4.5 s run took 66 s wall
+#            on an H100 (session 6), the bed reaching its angle by ~1.5 s and its first avalanche at
+#            ~2.7 s; the 8 s 2 rpm runs 114 s)
 #   oil2     the same at 2 rpm (OIL2; the bed needs ~3.5 s to reach its static angle, so ~8 s and more)
 #   gondretcure  the same five bounces with the near-contact cure (bench_gondret.py --cure: [liquid]
 #            exclusion_gap_cells = 2, hydrodynamics_in_contact = false), then with the exclusion alone,
 #            lubrication on and off (~2 x the gondret part; speed margin 3, unmeasured: the exclusion lets
 #            the film's liquid leave the gap faster than the default margin's 2.5 U)
-# then `warp-tumbler analyze` on the oil runs. Default PARTS="gondret oil5": about 7 minutes.
-# The 2 rpm pair (~8 min, its own call): PARTS=oil2. The seed protocol (one turn + 10 s, ~10 min per
-# 5 rpm run) needs more than one call: `simulate --resume`. Both modes of a pair use the same scene and
+# then `warp-tumbler analyze` on the oil runs. Default PARTS="gondret oil5": about 5 minutes (H100,
+# session 6). The 2 rpm pair: ~4 min. The seed protocol (one turn + 10 s) took 305 s for oil_5rpm;
+# 2 rpm (40 s) needs more than one call: `simulate --resume`. Both modes of a pair use the same scene and
 # fluid step: the scene's own (configs/oil_*rpm_lubrication.toml) unless OIL_TIME_STEP is set.
 # Run from the repository root after `source /tmp/devwarp/use.sh`; text results go to $OUT (the run
 # files stay in $RUNS: their mid-plane records are too large to bring back).
@@ -26,8 +26,8 @@ cd "$(dirname "$0")/.."
 PARTS=${PARTS:-"gondret oil5"}
 CPD=${GONDRET_CPD:-8}
 DT=${OIL_TIME_STEP:-}  # empty: the scene's own time_step
-OIL5=${OIL5:-"4.5 1.5 150"}
-OIL2=${OIL2:-"8.0 3.5 260"}
+OIL5=${OIL5:-"4.5 1.5 130"}
+OIL2=${OIL2:-"8.0 3.5 170"}
 nvidia-smi --query-gpu=name,clocks.sm,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 if [[ " $PARTS " == *" gondret "* ]]; then
   timeout "${GONDRET_TIMEOUT:-150}" python3 benchmarks/bench_gondret.py --cells-per-diameter "$CPD" --lubrication both \
