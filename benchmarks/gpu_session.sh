@@ -65,7 +65,7 @@ fi
 if has repeat; then
   # the whole comparison to the file (sync vs sync comes first), its summary lines to the screen
   timeout 90 python3 benchmarks/readout_repeat.py test_liquid_tiny --duration 0.04 --device cuda:0 > "$OUT/readout_repeat.txt" 2>&1
-  grep -E "datasets differ|^[^ ]" "$OUT/readout_repeat.txt" | tail -6
+  grep -v "^ " "$OUT/readout_repeat.txt" | tail -6
 fi
 if has consistency; then
   timeout 90 warp-tumbler bench --suite consistency --device cuda:0 --reference .bench/consistency_ref_cpu.npz \

@@ -425,10 +425,10 @@ def test_liquid_drum_ten_times_more_and_less_viscous_than_oil_is_stable(device, 
     known in advance where that is shorter (viscous rho_min h^2/(6 mu) = 0.54 ms binds at 7e-4;
     at 7e-6 the smallest, central advection 2 nu/(Omega R)^2 of the liquid at the wall, is 3.5 ms,
     so the 1 ms step runs at cell Reynolds number Omega R h / nu = 13). Bounds: the run completes
-    (no flag, no limit exceeded on the device: worst dt/limit < 1, measured 0.78 at 0.43 ms / 0.44 at 1 ms), the pressure
-    solves converge, beads and liquid inside the cylinder never faster than 1.2 Omega R (a bed
-    turning with its drum at Froude number 0.02; measured 0.86 / 0.99 and 0.89 / 1.02), no overlap reaches 1% d and
-    none escape."""
+    (no flag, no limit exceeded on the device: worst dt/limit < 1, measured 0.78 at 0.43 ms / 0.44
+    at 1 ms), the pressure solves converge, beads and liquid inside the cylinder never faster than
+    1.2 Omega R (a bed turning with its drum at Froude number 0.02; measured 0.86 / 0.99 and
+    0.89 / 1.02), no overlap reaches 1% d and none escape."""
     cfg = load_config("test_liquid_tiny", {"liquid.kinematic_viscosity": viscosity, "run.duration": 0.1,
                                            "output.snapshot_interval": 0.02})
     time_step = min(cfg.liquid.time_step, 0.8 * explicit_step_limit(cfg))

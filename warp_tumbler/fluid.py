@@ -503,7 +503,12 @@ class PressureSolver:
 
 
 class FluidStabilityError(RuntimeError):
-    """A fluid step was taken with dt above one of the explicit limits."""
+    """A fluid step was taken with dt above one of the explicit limits; ``report`` is the
+    StabilityReport that found it."""
+
+    def __init__(self, message: str, report: "StabilityReport | None" = None):
+        super().__init__(message)
+        self.report = report
 
 
 @dataclass(frozen=True)
@@ -684,12 +689,13 @@ class FluidSolver:
         a NaN or Inf in the liquid."""
         report = self.stability()
         if report.nonfinite_checks > 0:
-            raise FluidStabilityError(f"non-finite liquid velocity, density or viscosity found by {report.nonfinite_checks} check(s)")
+            raise FluidStabilityError(f"non-finite liquid velocity, density or viscosity found by {report.nonfinite_checks} check(s)",
+                                      report)
         if report.violations > 0:
             raise FluidStabilityError(
                 f"fluid dt exceeded an explicit limit in {report.violations} check(s), worst dt/limit = {report.worst_ratio:.3g}; "
-                f"last limits: CFL {report.dt_cfl:.3g} s, viscous {report.dt_viscous:.3g} s, central advection {report.dt_advection:.3g} s"
-            )
+                f"last limits: CFL {report.dt_cfl:.3g} s, viscous {report.dt_viscous:.3g} s, central advection {report.dt_advection:.3g} s",
+                report)
         return report
 
     def reset_stability(self) -> None:

@@ -455,8 +455,8 @@ class Simulation:
             try:
                 self.stepper.solver.raise_if_unstable()
             except FluidStabilityError as e:
-                # the sticky worst dt/limit says how much shorter the step that tripped had to be
-                worst = self.stepper.solver.stability().worst_ratio
+                # the sticky worst dt/limit (of the report that tripped) says how much shorter the step had to be
+                worst = e.report.worst_ratio
                 hint = ""
                 if math.isfinite(worst) and worst > 1.0:
                     hint = (f" to {LIQUID_STEP_SAFETY * self.plan.fluid_dt / worst:.3g} s or less ({LIQUID_STEP_SAFETY} of "
