@@ -46,6 +46,8 @@ def main(argv=None):
                    help="[liquid] hydrodynamics_in_contact = false: no liquid force while touching")
     p.add_argument("--cure", action="store_true",
                    help="the near-contact cure: --exclusion-gap-cells 2 --dry-contact (docs/VALIDATION.md)")
+    p.add_argument("--body-retraction", type=float, default=None,
+                   help="[liquid] body_retraction [cells] (default 0: off)")
     p.add_argument("--tube-diameters", type=float, default=6.0, help="tube diameter / d")
     p.add_argument("--speed-margin", type=float, default=BounceSetup.speed_margin,
                    help="largest liquid speed / U the fluid step allows for (the exclusion lets the film's liquid "
@@ -69,6 +71,8 @@ def main(argv=None):
         overrides["liquid.exclusion_volume"] = args.exclusion_volume == "on"
     if args.dry_contact:
         overrides["liquid.hydrodynamics_in_contact"] = False
+    if args.body_retraction is not None:
+        overrides["liquid.body_retraction"] = args.body_retraction
     modes = {"on": (True,), "off": (False,), "both": (True, False)}[args.lubrication]
     device_name = f"{device} ({wp.get_device(device).name})"
     print(f"Gondret et al. 2002 bounces on {device_name}, d/h = {args.cells_per_diameter:g}, "

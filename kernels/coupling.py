@@ -127,16 +127,32 @@ def sphere_motion_after_fit(
     prescribed_angular_velocity: wp.array(dtype=wp.vec3),
     fitted_velocity: wp.array(dtype=wp.vec3),
     fitted_angular_velocity: wp.array(dtype=wp.vec3),
-    # outputs
+    forced_mass_share: wp.array(dtype=float),
+    forced_inertia_share: wp.array(dtype=float),
+    buoyant_gravity_step: wp.vec3,
+    # in-out: the velocity the liquid was forced to in P2, then the sphere's new motion
     velocity: wp.array(dtype=wp.vec3),
     angular_velocity: wp.array(dtype=wp.vec3),
 ):
     """P3: a free sphere takes the rigid fit of the momentum inside it; a prescribed (kinematic)
-    sphere keeps its given motion, and the blend that follows holds its interior to it."""
+    sphere keeps its given motion, and the blend that follows holds its interior to it.
+
+    With body retraction the forced body is a ball of radius r - delta: its mass and inertia are
+    the shares f_m = ((r - delta)/r)^3 and f_I = f_m (r - delta)^2/r^2 of the sphere's. The fit
+    changed that body's momentum by the liquid's impulse on it, so the whole sphere's velocity
+    changes by f_m of the fitted change, plus the buoyant weight the liquid shell between r - delta
+    and r does not carry, (1 - f_m)(1 - rho_f/rho_p) g dt. f_m = 1 (no retraction) takes the fit as
+    it is."""
     s = wp.tid()
     if prescribed[s] != 0:
         velocity[s] = prescribed_velocity[s]
         angular_velocity[s] = prescribed_angular_velocity[s]
+        return
+    f_m = forced_mass_share[s]
+    if f_m < 1.0:
+        velocity[s] = velocity[s] + f_m * (fitted_velocity[s] - velocity[s]) + (1.0 - f_m) * buoyant_gravity_step
+        angular_velocity[s] = angular_velocity[s] + forced_inertia_share[s] * (
+            fitted_angular_velocity[s] - angular_velocity[s])
     else:
         velocity[s] = fitted_velocity[s]
         angular_velocity[s] = fitted_angular_velocity[s]

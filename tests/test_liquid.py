@@ -8,13 +8,15 @@ import numpy as np
 import pytest
 
 from warp_tumbler.cli import main
-from warp_tumbler.config import config_from_dict, load_config
+from warp_tumbler.config import ConfigError, config_from_dict, load_config
 from warp_tumbler.drag import haberman_factor, terminal_speed_in_tube
 from warp_tumbler.simulation import Simulation
 
 
 def liquid_scene(*, count=0, diameter=0.01, drum_diameter=0.04, drum_width=0.012, rpm=30.0, nu=1.0e-3,
-                 cells_per_diameter=4.0, time_step=5.0e-4, duration=0.15, interval=0.05, gravity=(0.0, -9.81, 0.0)):
+                 cells_per_diameter=4.0, time_step=5.0e-4, duration=0.15, interval=0.05, gravity=(0.0, -9.81, 0.0),
+                 **liquid):
+    """A small drum scene; `liquid`: more [liquid] keys."""
     return config_from_dict({
         "scene": {"name": "liquid_test", "gravity": list(gravity)},
         "drum": {"diameter": drum_diameter, "width": drum_width, "rotation_rpm": rpm, "spin_up_time": 0.0},
@@ -22,7 +24,7 @@ def liquid_scene(*, count=0, diameter=0.01, drum_diameter=0.04, drum_width=0.012
         "fill": {"settle": False},
         "contact": {"stiffness_normal": 2.0e4},
         "liquid": {"density": 1000.0, "kinematic_viscosity": nu, "cells_per_diameter": cells_per_diameter,
-                   "margin_cells": 2, "time_step": time_step},
+                   "margin_cells": 2, "time_step": time_step, **liquid},
         "run": {"duration": duration}, "output": {"snapshot_interval": interval}})
 
 
@@ -58,14 +60,19 @@ def test_particle_free_drum_spins_up_to_rigid_rotation(device):
     assert np.abs(u_theta - omega * r)[inside].max() > 1e-3 * omega * radius or snaps[1]["time"] > 0.1
 
 
-def test_coupling_hands_the_markers_reaction_back_to_the_spheres(device):
+@pytest.mark.parametrize("body_retraction", [0.0, 0.5])
+def test_coupling_hands_the_markers_reaction_back_to_the_spheres(device, body_retraction):
     """Newton's third law across the interface. Two spheres moving in liquid at rest, drum at rest,
     no gravity: one forcing pass (P2: volume part, then markers on the fluid share) and one rigid
-    fit (P3) with the fluid solve left out. The volume part puts each sphere's momentum (its
-    alpha-weighted grid mass times its velocity) on the grid; the markers then push liquid along,
-    and the spheres give exactly that back, so the grid's total momentum is still the spheres'
-    initial momentum, to float32 round-off (1e-5 relative), while the spheres have slowed."""
-    cfg = liquid_scene(count=2, drum_diameter=0.06, drum_width=0.03, rpm=0.0, gravity=(0.0, 0.0, 0.0))
+    fit (P3) with the fluid solve left out. The volume part puts each sphere's forced body (its
+    alpha-weighted grid mass m_s) at its velocity on the grid; the markers then push liquid along,
+    and the spheres give exactly that back, so liquid plus spheres still hold the spheres' initial
+    momentum, to float32 round-off (1e-5 relative), while the spheres have slowed. A sphere counts as
+    m_s / f_m: with [liquid] body_retraction the forced ball of radius r - delta carries the share
+    f_m = ((r - delta)/r)^3 of its mass (f_I = f_m ((r - delta)/r)^2 of its inertia), and P3 moves
+    the whole sphere by f_m (f_I) of the fitted change (1 without retraction)."""
+    cfg = liquid_scene(count=2, drum_diameter=0.06, drum_width=0.03, rpm=0.0, gravity=(0.0, 0.0, 0.0),
+                       body_retraction=body_retraction)
     position = np.array([[-0.012, 0.0, 0.015], [0.012, 0.003, 0.015]])
     velocity = np.array([[0.05, 0.01, 0.0], [-0.02, 0.0, 0.03]])
     sim = Simulation(cfg, device=device, position=position, velocity=velocity)
@@ -74,13 +81,34 @@ def test_coupling_hands_the_markers_reaction_back_to_the_spheres(device):
     st._mixture_into(fluid)
     st.force_to_spheres(fluid)
     st.rigidify(fluid)
-    mass = st.ib.moments.numpy()[:, 0, :]  # per sphere, per axis: sum of alpha rho_face h^3 [kg]
+    moments = st.ib.moments.numpy().astype(float)
+    mass = moments[:, 0, :]  # per sphere, per axis: sum of alpha rho_face h^3 [kg]
+    coupling = moments[:, 1:4, :]  # B_a = sum over a-faces of alpha rho_face h^3 (d x e_a) [kg m]
     after = sim.state.velocity.numpy().astype(float)
-    expected = np.sum(mass * velocity, axis=0)
-    np.testing.assert_allclose(st.grid_momentum(), expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
+    spin = sim.state.angular_velocity.numpy().astype(float)
+    radius, h = 0.5 * cfg.particles.diameter, st.grid.spacing
+    share = ((radius - body_retraction * h) / radius) ** 3
+    inertia_share = share * ((radius - body_retraction * h) / radius) ** 2
+    np.testing.assert_allclose(st.forced_mass_share.numpy(), share, rtol=1e-6)
+    np.testing.assert_allclose(st.forced_inertia_share.numpy(), inertia_share, rtol=1e-6)
+    expected = np.sum(mass / share * velocity, axis=0)
+    # the part of the spheres off the grid: (1/f_m - 1) m_s U, and the fit's small U-Omega coupling
+    # on the discrete faces, B_a . Omega, scaled like the spin it comes with (1/f_I - 1)
+    off_grid = (1.0 / share - 1.0) * mass * after + (1.0 / inertia_share - 1.0) * np.einsum("sak,sk->sa", coupling, spin)
+    total = st.grid_momentum() + off_grid.sum(axis=0)
+    np.testing.assert_allclose(total, expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
     pushed = st.reaction_force.numpy()
     assert np.all(np.sum(pushed * velocity, axis=1) > 0.0)  # the markers pushed the liquid along
     assert np.all(np.linalg.norm(after, axis=1) < np.linalg.norm(velocity, axis=1))
+
+
+def test_body_retraction_is_validated():
+    """The key and the forced radius it leaves are checked, and the error names them."""
+    with pytest.raises(ConfigError, match=r"\[liquid\] body_retraction = 2.5"):
+        liquid_scene(body_retraction=2.5)
+    cfg = liquid_scene(count=1, cells_per_diameter=3.0, gravity=(0.0, 0.0, 0.0), body_retraction=1.2)
+    with pytest.raises(ConfigError, match=r"body_retraction = 1.2 .* forced radius of 0.4\d cells; it must stay at least 0.5"):
+        Simulation(cfg, device="cpu", position=np.array([[0.0, 0.0, 0.006]]))
 
 
 def test_liquid_run_file_has_the_midplane_and_solver_record(tmp_path, device):
@@ -128,13 +156,19 @@ def test_oil_scenes_plan_whole_steps():
         assert plan.snapshot_interval == pytest.approx(cfg.output.snapshot_interval, rel=1e-6)
 
 
-def test_sphere_settles_at_the_drag_law_speed_in_a_tube(device):
+@pytest.mark.parametrize("body_retraction, band", [(0.0, (0.68, 0.80)), (0.4, (0.92, 1.08))])
+def test_sphere_settles_at_the_drag_law_speed_in_a_tube(device, body_retraction, band):
     """A glass sphere released on the axis of the drum, with gravity along the axis, so the drum is a
     tube (r/R = 1/4, Haberman factor 1.98) closed by the end plates. Expected terminal speed 0.0356
     m/s (Re 0.49). The diffuse interface makes the sphere hydrodynamically larger by ~0.3 h (larger
     Stokes drag and wall factor): measured 0.0263 m/s at d/h = 4 (-26%), 0.0304 at d/h = 6 (-15%),
-    0.0330 at d/h = 8 (-7.4%) (docs/BENCHMARKS.md). At this test's d/h = 4 it must settle 20-32% slower than the law, steadily
-    (its speed constant to 2% over the last 0.15 s)."""
+    0.0330 at d/h = 8 (-7.4%) (docs/BENCHMARKS.md). At this test's d/h = 4 it must settle 20-32%
+    slower than the law, steadily (its speed constant to 2% over the last 0.15 s).
+
+    With [liquid] body_retraction = 0.4 h the forced body is a ball of 1.6 h (51% of the sphere's
+    mass); P3 adds the other 49% of the mass and of the buoyant weight. Measured +4.0% (0.25 h:
+    -8.8%; docs/COUPLING.md, Body retraction); the band, 8% either side of the law, excludes the
+    unretracted -26% and a shell left without its weight (about half the speed)."""
     d, rho_f, mu, g = 0.006, 919.0, 0.4, 9.81
     tube_radius, length = 2.0 * d, 6.0 * d
     cfg = config_from_dict({
@@ -143,7 +177,7 @@ def test_sphere_settles_at_the_drag_law_speed_in_a_tube(device):
         "particles": {"count": 1, "diameter": d, "density": 2490.0},
         "fill": {"settle": False}, "contact": {"stiffness_normal": 2.0e4},
         "liquid": {"density": rho_f, "kinematic_viscosity": mu / rho_f, "cells_per_diameter": 4.0,
-                   "margin_cells": 2, "time_step": 1.0 / 3000.0},
+                   "margin_cells": 2, "time_step": 1.0 / 3000.0, "body_retraction": body_retraction},
         "run": {"duration": 0.3}, "output": {"snapshot_interval": 0.05}})
     sim = Simulation(cfg, device=device, position=np.array([[0.0, 0.0, length - 1.5 * d]]))
     sim.settle()
@@ -153,7 +187,7 @@ def test_sphere_settles_at_the_drag_law_speed_in_a_tube(device):
     expected = terminal_speed_in_tube(diameter=d, tube_radius=tube_radius, particle_density=2490.0,
                                       fluid_density=rho_f, viscosity=mu, gravity=g)
     assert expected == pytest.approx(0.0356, rel=0.01) and haberman_factor(0.25) == pytest.approx(1.979, rel=1e-3)
-    assert 0.68 * expected < speeds[-1] < 0.80 * expected
+    assert band[0] * expected < speeds[-1] < band[1] * expected
     assert np.ptp(speeds[-4:]) < 0.02 * speeds[-1]
     # it stayed on the axis
     assert np.hypot(*snaps[-1]["position"][0, :2]) < 0.01 * d

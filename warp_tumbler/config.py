@@ -198,6 +198,10 @@ class LiquidConfig:
                                 doc="alpha of a cell: smoothed 2^3 sub-sampling or the corner formula")
     marker_retraction: float = param(0.0, unit="cells", ge=0.0, le=1.0,
                                      doc="sphere markers this far inside the surface (Breugem 2012: 0.3)")
+    body_retraction: float = param(0.0, unit="cells", ge=0.0, le=2.0,
+                                   doc="the whole forced body (solid fraction, volume force, rigid fit and markers) "
+                                       "this far inside the surface; contacts, mass and weight keep the full sphere "
+                                       "(docs/COUPLING.md, Body retraction); 0: off")
     marker_forcing_passes: int = param(1, ge=1, le=8,
                                        doc="multi-direct forcing: passes of the sphere markers per fluid step, each "
                                            "interpolating the field the previous one left (Luo et al. 2007; "

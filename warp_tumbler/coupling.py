@@ -39,7 +39,7 @@ import math
 import numpy as np
 import warp as wp
 
-from warp_tumbler.config import Config
+from warp_tumbler.config import Config, ConfigError
 from warp_tumbler.fluid import FaceField, FluidGrid, FluidModel, FluidSolver, PressureOptions
 from warp_tumbler.kernels import coupling as ck
 from warp_tumbler.markers import CouplingOptions, ImmersedBoundary, MarkerSet, disc_rectangle_area
@@ -110,7 +110,9 @@ class LiquidStepper(GraphStepper):
                                                            marker_retraction=liquid.marker_retraction),
                                    device=self.device)
         h = self.grid.spacing
-        self.sphere_markers = (MarkerSet.for_spheres(radius=radius, spacing=h, retraction=liquid.marker_retraction * h,
+        self._init_body_retraction(cfg, radius)
+        self.sphere_markers = (MarkerSet.for_spheres(radius=radius, spacing=h,
+                                                     retraction=(liquid.marker_retraction + liquid.body_retraction) * h,
                                                      device=self.device)
                                if model.particle_count else None)
         self.marker_passes = int(liquid.marker_forcing_passes)
@@ -182,14 +184,36 @@ class LiquidStepper(GraphStepper):
             n = self.model.particle_count
             self.velocity_after_contacts = wp.zeros(n, dtype=wp.vec3, device=self.device)
             self.angular_velocity_after_contacts = wp.zeros(n, dtype=wp.vec3, device=self.device)
-            # a touching sphere keeps its weight less buoyancy: the liquid's hydrostatic share
-            buoyancy = 1.0 - self.fluid_density / self.particle_density
-            self.buoyant_gravity_step = tuple(buoyancy * g * self.fluid_dt for g in cfg.scene.gravity)
+
+    def _init_body_retraction(self, cfg: Config, radius: np.ndarray):
+        """[liquid] body_retraction: the radius the liquid forcing sees (alpha, volume force, rigid
+        fit; the markers sit that much further in), and the shares of each sphere's mass and inertia
+        that forced ball carries (P3 adds the rest, kernels/coupling.py sphere_motion_after_fit).
+        Without retraction the forcing takes the model's radius and the shares are 1."""
+        retraction = cfg.liquid.body_retraction * self.grid.spacing
+        forced = radius - retraction
+        innermost = forced - cfg.liquid.marker_retraction * self.grid.spacing
+        if radius.size and innermost.min() < 0.5 * self.grid.spacing:
+            raise ConfigError(
+                f"[liquid] body_retraction = {cfg.liquid.body_retraction} (with marker_retraction = "
+                f"{cfg.liquid.marker_retraction}) cells leaves a forced radius of {innermost.min() / self.grid.spacing:.2f} "
+                f"cells; it must stay at least 0.5 cells (the spheres are {2.0 * radius.min() / self.grid.spacing:.1f} "
+                f"cells across)")
+        share = np.ones_like(radius) if retraction == 0.0 else (forced / radius) ** 3
+        self.forcing_radius = (self.model.particle_radius if retraction == 0.0 else
+                               wp.array(forced.astype(np.float32), dtype=float, device=self.device))
+        self.forced_mass_share = wp.array(share.astype(np.float32), dtype=float, device=self.device)
+        self.forced_inertia_share = wp.array((share * (forced / radius) ** 2).astype(np.float32), dtype=float,
+                                             device=self.device)
+        # the weight less buoyancy per step (the liquid's hydrostatic share): what P3 adds for the
+        # unforced shell, and what a touching sphere keeps with hydrodynamics_in_contact = false
+        buoyancy = 1.0 - self.fluid_density / self.particle_density
+        self.buoyant_gravity_step = tuple(buoyancy * g * self.fluid_dt for g in cfg.scene.gravity)
 
     # -- pieces -----------------------------------------------------------------------------------
 
     def _mixture_into(self, fluid_state):
-        self.ib.compute_solid_fraction(position=self.state.position, radius=self.model.particle_radius)
+        self.ib.compute_solid_fraction(position=self.state.position, radius=self.forcing_radius)
         # markers drive only what neither a sphere nor the drum's body holds
         for extra, fraction in zip(self.drum_fraction.components, self.ib.solid_fraction.components):
             wp.launch(ck.add_fraction, dim=fraction.shape, inputs=[extra], outputs=[fraction], device=self.device)
@@ -263,7 +287,7 @@ class LiquidStepper(GraphStepper):
         """Drive the solid share of every face inside a sphere to the given rigid motion."""
         self._zero_force()
         self.ib.add_volume_force(velocity=fluid_state.velocity, density=fluid_state.density,
-                                 position=self.state.position, radius=self.model.particle_radius,
+                                 position=self.state.position, radius=self.forcing_radius,
                                  sphere_velocity=velocity, sphere_angular_velocity=angular_velocity,
                                  dt=self.fluid_dt, force=self.force)
         self._apply(fluid_state)
@@ -291,7 +315,7 @@ class LiquidStepper(GraphStepper):
             wp.copy(self.angular_velocity_after_contacts, s.angular_velocity)
         if self.record_forcing:  # what the volume part below gives the grid, from the moments of u^n
             self.ib.accumulate_moments(velocity=fluid_state.velocity, density=fluid_state.density,
-                                       position=s.position, radius=self.model.particle_radius)
+                                       position=s.position, radius=self.forcing_radius)
             self._record_forcing(ck.FORCING_BEFORE)
         self._volume_force(fluid_state, s.velocity, s.angular_velocity)
         self.ib.update_markers(markers=self.sphere_markers, position=s.position, velocity=s.velocity,
@@ -315,11 +339,12 @@ class LiquidStepper(GraphStepper):
             return
         s, ib = self.state, self.ib
         ib.fit_rigid_motion(velocity=fluid_state.velocity, density=fluid_state.density, position=s.position,
-                            radius=self.model.particle_radius,
+                            radius=self.forcing_radius,
                             reaction=(self.reaction_force, self.reaction_torque, self.fluid_dt))
         wp.launch(ck.sphere_motion_after_fit, dim=self.model.particle_count, device=self.device,
                   inputs=[self.prescribed, self.prescribed_velocity, self.prescribed_angular_velocity,
-                          ib.rigid_velocity, ib.rigid_angular_velocity],
+                          ib.rigid_velocity, ib.rigid_angular_velocity, self.forced_mass_share,
+                          self.forced_inertia_share, wp.vec3(*self.buoyant_gravity_step)],
                   outputs=[s.velocity, s.angular_velocity])
         if self.dry_contacts:
             ib.keep_motion_in_contact(prescribed=self.prescribed, buoyant_gravity_step=self.buoyant_gravity_step,

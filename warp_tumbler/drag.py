@@ -98,6 +98,8 @@ class TowedSphere:
     """[liquid] marker_retraction [cells]."""
     marker_passes: int = 1
     """[liquid] marker_forcing_passes (multi-direct forcing)."""
+    body_retraction: float = 0.0
+    """[liquid] body_retraction [cells]."""
 
     @property
     def viscosity(self) -> float:
@@ -155,7 +157,8 @@ class TowedSphere:
             "contact": {"stiffness_normal": stiffness},
             "liquid": {"density": rho, "kinematic_viscosity": self.viscosity / rho,
                        "cells_per_diameter": self.cells_per_diameter, "margin_cells": 2, "time_step": dt,
-                       "marker_retraction": self.marker_retraction, "marker_forcing_passes": self.marker_passes},
+                       "marker_retraction": self.marker_retraction, "marker_forcing_passes": self.marker_passes,
+                       "body_retraction": self.body_retraction},
             "run": {"duration": self.duration},
             "output": {"snapshot_interval": self.snapshot_interval},
         }

@@ -46,7 +46,7 @@ SETTLING = dict(diameter=0.006, particle_density=2490.0, fluid_density=919.0, vi
 
 
 def settling_scene(*, cells_per_diameter: float, time_step_fraction: float, pressure_tolerance: float,
-                   duration: float) -> Config:
+                   duration: float, body_retraction: float = 0.0) -> Config:
     """One 6 mm glass sphere in a tube of 4 d x 6 d of a liquid 440 times as viscous as water (Re ~ 0.1:
     the Stokes regime, where the wall factor is known). The fluid step is `time_step_fraction` of the
     explicit viscous limit rho h^2 / (6 mu)."""
@@ -61,7 +61,7 @@ def settling_scene(*, cells_per_diameter: float, time_step_fraction: float, pres
         "fill": {"settle": False}, "contact": {"stiffness_normal": 2.0e4},
         "liquid": {"density": s["fluid_density"], "kinematic_viscosity": s["viscosity"] / s["fluid_density"],
                    "cells_per_diameter": cells_per_diameter, "margin_cells": 2, "time_step": time_step,
-                   "pressure_tolerance": pressure_tolerance},
+                   "pressure_tolerance": pressure_tolerance, "body_retraction": body_retraction},
         "run": {"duration": duration}, "output": {"snapshot_interval": duration / 6.0}})
 
 
@@ -73,11 +73,11 @@ def settling_expected_speed() -> float:
 
 
 def settling_sphere(*, device: str, cells_per_diameter: float = 8.0, time_step_fraction: float = 0.4,
-                    pressure_tolerance: float = 1.0e-6, duration: float = 0.3) -> dict:
+                    pressure_tolerance: float = 1.0e-6, duration: float = 0.3, body_retraction: float = 0.0) -> dict:
     """Release from rest 1.5 d below the top plate; the terminal speed is the last snapshot's (the
     sphere is terminal after ~0.05 s and still 3 d clear of the bottom plate at 0.3 s)."""
     cfg = settling_scene(cells_per_diameter=cells_per_diameter, time_step_fraction=time_step_fraction,
-                         pressure_tolerance=pressure_tolerance, duration=duration)
+                         pressure_tolerance=pressure_tolerance, duration=duration, body_retraction=body_retraction)
     d = SETTLING["diameter"]
     sim = Simulation(cfg, device=device, position=np.array([[0.0, 0.0, cfg.drum.width - 1.5 * d]]))
     sim.settle()
@@ -88,7 +88,9 @@ def settling_sphere(*, device: str, cells_per_diameter: float = 8.0, time_step_f
     expected = settling_expected_speed()
     speed = float(-snaps[-1]["velocity"][0, 2])
     steps = round(duration / sim.plan.fluid_dt)
-    return {"grid": list(sim.stepper.grid.shape), "fluid_dt": sim.plan.fluid_dt, "simulated_s": duration,
+    nu_dt_h2 = SETTLING["viscosity"] / SETTLING["fluid_density"] * sim.plan.fluid_dt / sim.stepper.grid.spacing**2
+    return {"grid": list(sim.stepper.grid.shape), "fluid_dt": sim.plan.fluid_dt, "viscous_number": nu_dt_h2,
+            "simulated_s": duration,
             "wall_s": wall, "wall_s_per_sim_s": wall / duration, "ms_per_step": 1e3 * wall / steps,
             "value": speed, "reference": expected, "error": abs(speed / expected - 1.0),
             "signed_error": speed / expected - 1.0,
