@@ -4,6 +4,10 @@ step. Prints what ran, on which device, and the state it ran on. One 'RESULT {..
 
     python benchmarks/bench_liquid.py --scene oil_5rpm --device cuda:0
     python benchmarks/bench_liquid.py --scene test_liquid_tiny --device cpu --warm 0.01 --measure 0.01
+
+--deterministic compiles the liquid kernels in Warp's run-to-run deterministic mode (what
+`simulate --deterministic` does), to measure its cost beside a run without it. The phase split
+comes from eager launches, where each deterministic launch also waits for the host once.
 """
 
 from __future__ import annotations
@@ -71,9 +75,14 @@ def main(argv=None):
     p.add_argument("--profile-blocks", type=int, default=3, help="eager blocks under CUDA activity timing")
     p.add_argument("--device", default=None)
     p.add_argument("--out", default=None)
+    p.add_argument("--deterministic", action="store_true", help="Warp's run-to-run deterministic liquid kernels")
     args = p.parse_args(argv)
     wp.init()
     device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
+    if args.deterministic:
+        from warp_tumbler.determinism import enable_deterministic
+
+        enable_deterministic("run_to_run")  # before the Simulation builds its solvers and graphs
     cfg = load_config(args.scene)
     sim = Simulation(cfg, device=device)
     t0 = time.perf_counter()
@@ -112,7 +121,7 @@ def main(argv=None):
         stepper.phase_timer = None
     speeds = np.linalg.norm(sim.state.velocity.numpy(), axis=1)
     result = {
-        "bench": "liquid", "scene": args.scene, "device": device_label(device),
+        "bench": "liquid", "scene": args.scene, "device": device_label(device), "deterministic": args.deterministic,
         "grid": list(stepper.grid.shape), "spheres": cfg.particles.count, "fluid_dt": sim.plan.fluid_dt,
         "dem_substeps_per_fluid_step": sim.plan.substeps_per_fluid_step,
         "settled": fill.settled, "settle_sim_s": fill.settle_time, "settle_wall_s": settle_wall,

@@ -7,6 +7,8 @@
 #   pressure     bench_pressure solves + profile (fused and separate MG layouts on the same card)
 #   snapshots    air_5rpm recorded through `simulate`, synchronous vs asynchronous read-out
 #   repeat       test_liquid_tiny twice synchronous and once asynchronous: what differs run to run (readout_repeat.py)
+#   repeat_det   the same with --deterministic (Warp's deterministic liquid kernels): nothing should differ
+#   det_cost     bench_liquid on oil_5rpm (0.2 s measured) without and with --deterministic: what it costs
 #   consistency  CPU-GPU (the dry fill at four times and a tiny liquid drum) of `warp-tumbler bench`
 #   liquid       the oil tumbler's speed and phase split (bench_liquid, 0.5 s)
 #   oil          the full oil_5rpm scene (one turn + 10 s recorded) and `warp-tumbler analyze` on it
@@ -66,6 +68,26 @@ if has repeat; then
   # the whole comparison to the file (sync vs sync comes first), its summary lines to the screen
   timeout 90 python3 benchmarks/readout_repeat.py test_liquid_tiny --duration 0.04 --device cuda:0 > "$OUT/readout_repeat.txt" 2>&1
   grep -v "^ " "$OUT/readout_repeat.txt" | tail -6
+fi
+if has repeat_det; then
+  timeout 150 python3 benchmarks/readout_repeat.py test_liquid_tiny --duration 0.04 --device cuda:0 --deterministic \
+    > "$OUT/readout_repeat_det.txt" 2>&1
+  grep -v "^ " "$OUT/readout_repeat_det.txt" | tail -6
+fi
+if has det_cost; then
+  # one process each: the mode is per process (compiled into the kernel modules)
+  for flag in "" --deterministic; do
+    timeout 200 python3 benchmarks/bench_liquid.py --scene oil_5rpm --warm 0.1 --measure 0.2 $flag \
+      --out "$OUT/det_cost.jsonl" > /dev/null 2>&1 || echo "det_cost: bench_liquid $flag failed or timed out"
+  done
+  [ -f "$OUT/det_cost.jsonl" ] && python3 - "$OUT/det_cost.jsonl" <<'PY'
+import json, sys
+for line in open(sys.argv[1]):
+    r = json.loads(line)
+    phases = {k: round(v["gpu_ms_per_step"], 3) for k, v in r.get("phases", {}).items()}
+    print({k: r.get(k) for k in ("deterministic", "device", "sim_s_per_wall_s", "ms_per_fluid_step", "first_block_wall_s",
+                                 "pressure_iterations_last")}, "phase gpu ms/step:", phases)
+PY
 fi
 if has consistency; then
   timeout 90 warp-tumbler bench --suite consistency --device cuda:0 --reference .bench/consistency_ref_cpu.npz \

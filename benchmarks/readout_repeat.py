@@ -5,7 +5,10 @@ If sync-vs-sync is as far apart as sync-vs-async, the difference is the device's
 (the liquid's spreading and reductions on CUDA), not the read-out; if sync-vs-sync is exact and
 async is not, the asynchronous read-out changes the run.
 
-    python benchmarks/readout_repeat.py test_liquid_tiny --duration 0.04 --device cuda:0
+    python benchmarks/readout_repeat.py test_liquid_tiny --duration 0.04 --device cuda:0 [--deterministic]
+
+With --deterministic every run uses `simulate --deterministic` (Warp's run-to-run deterministic
+mode for the liquid kernels): then both pairs should agree exactly on CUDA too.
 
 Prints, per pair, each dataset that differs with its largest difference and largest magnitude.
 """
@@ -25,6 +28,7 @@ def main():
     p.add_argument("scene", help="built-in scene name or TOML path")
     p.add_argument("--duration", type=float, default=None, help="[s] (default: the scene's)")
     p.add_argument("--device", default="cuda:0")
+    p.add_argument("--deterministic", action="store_true", help="pass --deterministic to every run")
     args = p.parse_args()
     runs = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -33,10 +37,13 @@ def main():
             command = ["simulate", args.scene, "--device", args.device, "--out", str(out), "--quiet", "--readout", mode]
             if args.duration is not None:
                 command += ["--duration", str(args.duration)]
+            if args.deterministic:
+                command.append("--deterministic")
             if cli(command) != 0:
                 raise SystemExit(f"readout_repeat: the {tag} run failed")
             runs[tag] = run_file_contents(out)[0]
-    print(f"{args.scene} on {args.device}, {args.duration or 'its own'} s: datasets that differ")
+    mode = ", deterministic" if args.deterministic else ""
+    print(f"{args.scene} on {args.device}{mode}, {args.duration or 'its own'} s: datasets that differ")
     for first, second in (("sync 1", "sync 2"), ("sync 1", "async")):
         a, b = runs[first], runs[second]
         differing = 0

@@ -715,7 +715,14 @@ def marker_force_density(
     marker_force[m] = (density / dt) * (marker_target[m] - marker_velocity[m])
 
 
-@wp.kernel
+# spread_component lives in a Warp module of its own so that warp_tumbler/determinism.py can give it
+# a larger deterministic record bound (64 atomics per marker thread) without raising the bound of
+# every other kernel here (each deterministic launch allocates and sorts threads x bound records).
+SPREAD_MODULE = "warp_tumbler.kernels.ibm_spread"
+wp.set_module_options({"enable_backward": False}, module=SPREAD_MODULE)
+
+
+@wp.kernel(module=SPREAD_MODULE)
 def spread_component(
     axis: int,
     grid: Grid,

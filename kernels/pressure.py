@@ -169,6 +169,22 @@ def inverse_diagonal(beta_x: Array3, beta_y: Array3, beta_z: Array3, diag_inv: A
 # --- CG ------------------------------------------------------------------------------------
 
 
+# KNOWN. The four kernels that both read scalars and accumulate others (begin_solve, start_solve,
+# update_solution, replace_residual) take the slots they read as a separate array ``known``. It is
+# ``scalars`` itself normally; Warp's deterministic mode (warp_tumbler/determinism.py) refuses to
+# compile a kernel that reads an array it also accumulates into with atomics (the reduction runs
+# after the kernel, so a read would see another order), so there ``known`` is a copy of
+# ``scalars`` taken by copy_scalars just before. The slots read and the slots accumulated are
+# disjoint in each of the four, so the copy holds the same values: the results are the same.
+
+
+@wp.kernel
+def copy_scalars(scalars: wp.array(dtype=wp.float64), known: wp.array(dtype=wp.float64)):
+    """known = scalars (one thread per slot): the read-only copy of KNOWN for deterministic mode."""
+    i = wp.tid()
+    known[i] = scalars[i]
+
+
 @wp.kernel
 def sum_cells(stride: int, n: wp.vec3i, a: Array3, scalars: wp.array(dtype=wp.float64), slot: int):
     """scalars[slot] += sum of a over all cells (launched tiled)."""
@@ -193,13 +209,14 @@ def begin_solve(
     x0: Array3d,
     b: Array3,
     q: Array3,
+    known: wp.array(dtype=wp.float64),
     scalars: wp.array(dtype=wp.float64),
 ):
     """b -= mean(b) (projects b onto the range of A); |b|^2; for a warm start q = A x0 and the
-    dots x0.b, x0.A x0 that scale it. Launched tiled."""
+    dots x0.b, x0.A x0 that scale it. Launched tiled. ``known``: the scalars read (see KNOWN)."""
     block, lane = wp.tid()
     count = n[0] * n[1] * n[2]
-    mean = float(scalars[S_SUM_B] / wp.float64(count))
+    mean = float(known[S_SUM_B] / wp.float64(count))
     bb = wp.float64(0.0)
     xb = wp.float64(0.0)
     xax = wp.float64(0.0)
@@ -232,6 +249,7 @@ def start_solve(
     b: Array3,
     q: Array3,
     diag_inv: Array3,
+    known: wp.array(dtype=wp.float64),
     scalars: wp.array(dtype=wp.float64),
     # outputs
     x: Array3d,
@@ -240,15 +258,15 @@ def start_solve(
     """x = s x0 with s = x0.b / x0.A x0 (0 for a cold start): the multiple of the last solution
     closest to the answer in the A-norm, so a warm start never does worse than a cold one;
     r = b - s A x0; accumulates r.r, sum r, sum x (and r.z for Jacobi). ``x`` may alias ``x0``.
-    Launched tiled."""
+    Launched tiled. ``known``: the scalars read (see KNOWN)."""
     block, lane = wp.tid()
     rr = wp.float64(0.0)
     rz = wp.float64(0.0)
     rsum = wp.float64(0.0)
     xsum = wp.float64(0.0)
     s = wp.float64(0.0)
-    if warm_start != 0 and scalars[S_XAX] > wp.float64(0.0):
-        s = scalars[S_XB] / scalars[S_XAX]
+    if warm_start != 0 and known[S_XAX] > wp.float64(0.0):
+        s = known[S_XB] / known[S_XAX]
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
         c = cell_of(index, n)
         rc = b[c[0], c[1], c[2]]
@@ -381,12 +399,14 @@ def update_solution(
     q: Array3,
     z: Array3,
     diag_inv: Array3,
+    known: wp.array(dtype=wp.float64),
     scalars: wp.array(dtype=wp.float64),
     x: Array3d,
     r: Array3,
 ):
     """alpha = r.z / p.Ap; x += alpha p; r -= alpha q; accumulates r.r, r_new.z_old (flexible CG),
-    sum r, sum x and, for Jacobi, the next r.z. ``z`` is the multigrid z (unused for Jacobi). Launched tiled."""
+    sum r, sum x and, for Jacobi, the next r.z. ``z`` is the multigrid z (unused for Jacobi). Launched tiled.
+    ``known``: the scalars read (see KNOWN)."""
     block, lane = wp.tid()
     rr = wp.float64(0.0)
     rz = wp.float64(0.0)
@@ -394,8 +414,8 @@ def update_solution(
     rsum = wp.float64(0.0)
     xsum = wp.float64(0.0)
     alpha = wp.float64(0.0)
-    if scalars[S_PQ] > wp.float64(0.0):
-        alpha = scalars[S_RZ] / scalars[S_PQ]
+    if known[S_PQ] > wp.float64(0.0):
+        alpha = known[S_RZ] / known[S_PQ]
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
         c = cell_of(index, n)
         xc = x[c[0], c[1], c[2]] + alpha * wp.float64(p[c[0], c[1], c[2]])
@@ -438,12 +458,14 @@ def replace_residual(
     b: Array3,
     x: Array3d,
     diag_inv: Array3,
+    known: wp.array(dtype=wp.float64),
     scalars: wp.array(dtype=wp.float64),
     r: Array3,
 ):
     """Once the recursive residual has converged: r = b - A x, accumulating |r|^2 (and r.r/diag for
-    Jacobi). Launched tiled; the test is uniform, so blocks return whole before any tile operation."""
-    if scalars[S_RR] > tolerance_sq * scalars[S_BB]:
+    Jacobi). Launched tiled; the test is uniform, so blocks return whole before any tile operation.
+    ``known``: the scalars read (see KNOWN)."""
+    if known[S_RR] > tolerance_sq * known[S_BB]:
         return
     block, lane = wp.tid()
     rr = wp.float64(0.0)

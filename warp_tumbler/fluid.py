@@ -335,6 +335,10 @@ class PressureSolver:
         else:
             self._z = None
         self._scalars = wp.zeros(pk.SCALAR_COUNT, dtype=wp.float64, device=self.device)
+        # the scalars read by the kernels that also accumulate (pressure.py, KNOWN): a copy in
+        # Warp's deterministic mode, which refuses a read of an accumulated array; else the same
+        deterministic = wp.get_module_options(pk)["deterministic"] != wp.DeterministicMode.NOT_GUARANTEED
+        self._known = wp.zeros_like(self._scalars) if deterministic else self._scalars
         self._counters = wp.zeros(pk.COUNTER_COUNT, dtype=wp.int32, device=self.device)
         self._keep_going = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._n = wp.vec3i(*n)
@@ -455,6 +459,13 @@ class PressureSolver:
 
     # -- solve --
 
+    def _read_scalars(self) -> wp.array:
+        """The ``known`` argument of pressure.py's reading-and-accumulating kernels, copied from the
+        scalars just before the launch when it is a separate array (deterministic mode)."""
+        if self._known is not self._scalars:
+            wp.launch(pk.copy_scalars, dim=pk.SCALAR_COUNT, inputs=[self._scalars, self._known], device=self.device)
+        return self._known
+
     def _iteration(self) -> None:
         n, dev = self._n, self.device
         count = self.grid.cell_count
@@ -465,9 +476,14 @@ class PressureSolver:
                 _launch_tiled(pk.dot_rz, count, [n, self._r, self._z, self._scalars], dev)
         wp.launch(pk.update_direction, dim=self.grid.shape, inputs=[jacobi, self._r, self._z, self._diag_inv, self._scalars, self._p], device=dev)
         _launch_tiled(pk.apply_operator_dot, count, [n, *self.beta, self._p, self._scalars, self._q], dev)
-        _launch_tiled(pk.update_solution, count, [n, jacobi, self._p, self._q, self._z, self._diag_inv, self._scalars, self._solution, self._r], dev)
         _launch_tiled(
-            pk.replace_residual, count, [n, jacobi, self._tolerance_sq, *self.beta, self.rhs, self._solution, self._diag_inv, self._scalars, self._r], dev
+            pk.update_solution, count, [n, jacobi, self._p, self._q, self._z, self._diag_inv, self._read_scalars(), self._scalars, self._solution, self._r], dev
+        )
+        _launch_tiled(
+            pk.replace_residual,
+            count,
+            [n, jacobi, self._tolerance_sq, *self.beta, self.rhs, self._solution, self._diag_inv, self._read_scalars(), self._scalars, self._r],
+            dev,
         )
         wp.launch(
             pk.iterate_scalars, dim=1, inputs=[n, self._tolerance_sq, self.options.max_iterations, self._scalars, self._counters, self._keep_going], device=dev
@@ -482,8 +498,10 @@ class PressureSolver:
         warm = int(self.options.warm_start)
         jacobi = int(self._jacobi)
         _launch_tiled(pk.sum_cells, count, [n, self.rhs, self._scalars, pk.S_SUM_B], dev)
-        _launch_tiled(pk.begin_solve, count, [n, warm, *self.beta, solution_in, self.rhs, self._q, self._scalars], dev)
-        _launch_tiled(pk.start_solve, count, [n, warm, jacobi, solution_in, self.rhs, self._q, self._diag_inv, self._scalars, solution_out, self._r], dev)
+        _launch_tiled(pk.begin_solve, count, [n, warm, *self.beta, solution_in, self.rhs, self._q, self._read_scalars(), self._scalars], dev)
+        _launch_tiled(
+            pk.start_solve, count, [n, warm, jacobi, solution_in, self.rhs, self._q, self._diag_inv, self._read_scalars(), self._scalars, solution_out, self._r], dev
+        )
         wp.launch(
             pk.init_scalars, dim=1, inputs=[n, self._tolerance_sq, self.options.max_iterations, self._scalars, self._counters, self._keep_going], device=dev
         )

@@ -41,6 +41,7 @@ def provenance(device_name: str) -> dict:
     import warp as wp
 
     from warp_tumbler import __version__
+    from warp_tumbler.determinism import deterministic_mode
 
     info = {
         "package_version": __version__,
@@ -51,6 +52,8 @@ def provenance(device_name: str) -> dict:
         "pid": np.int64(os.getpid()),
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "command": " ".join(sys.argv),
+        # Warp's deterministic mode of the liquid kernels (simulate --deterministic), or "off"
+        "deterministic": deterministic_mode(),
     }
     try:
         here = Path(__file__).resolve().parent

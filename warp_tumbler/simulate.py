@@ -32,6 +32,10 @@ def add_cli(sub):
                    help="snapshot read-out: async (default: copied on the device's stream while the next slot "
                         "runs) or sync (the device waits for the host at each slot; for benchmarks). The file is "
                         "the same either way")
+    p.add_argument("--deterministic", action="store_true",
+                   help="compile the liquid kernels in Warp's run-to-run deterministic mode: a liquid run on a GPU "
+                        "repeats bit for bit (slower; the CPU is deterministic anyway). With --resume the run's "
+                        "own setting is kept")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     from warp_tumbler.viz.target import add_rerun_options  # argparse only: rerun is imported when asked for
 
@@ -74,6 +78,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     overrides = {"run.duration": args.duration} if args.duration is not None else {}
     cfg = load_config(args.config or DEFAULT_SCENE, overrides)  # validated after the override
     device = pick_device(args.device)
+    apply_determinism(args.deterministic)
 
     from warp_tumbler.output import RunWriter, default_output_path
     from warp_tumbler.simulation import Simulation
@@ -91,6 +96,14 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise UserError(f"--out {out}: cannot create ({e.strerror or e})") from None
     return record(sim, writer, logger, rerun_target, out=out, quiet=args.quiet, device=device,
                   async_readout=args.readout == "async")
+
+
+def apply_determinism(deterministic: bool) -> None:
+    """--deterministic: before the Simulation (its kernels and solvers) exists."""
+    if deterministic:
+        from warp_tumbler.determinism import enable_deterministic
+
+        enable_deterministic("run_to_run")
 
 
 def open_logger(sim, rerun_target, log_every):
@@ -247,6 +260,8 @@ def resume(args: argparse.Namespace, rerun_target, log_every) -> int:
         if difference:
             raise UserError(f"{label}: the scene differs from the run's: {difference}")
     device = pick_device(args.device)
+    # a deterministic run stays so when resumed (the same kernels, so the same bits on the same device)
+    apply_determinism(args.deterministic or attrs.get("deterministic") == "run_to_run")
     sim = Simulation(cfg, device=device, use_graph=not args.no_graph)
     expected = {name: (tuple(shape), np.dtype(dtype)) for name, (shape, dtype) in sim.checkpoint_fields().items()}
     stored = {name: (tuple(shape), np.dtype(dtype)) for name, (shape, dtype) in layout.items()}
