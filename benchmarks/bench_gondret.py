@@ -20,8 +20,17 @@ import warp as wp
 
 from bench_common import emit  # noqa: E402  (a sibling script module)
 
-from warp_tumbler.bounce import GONDRET_CASES, STEEL_RESTITUTION, BounceSetup, experimental_restitution_ratio, run_bounce
+from warp_tumbler.bounce import (GONDRET_CASES, STEEL_RESTITUTION, BounceSetup, bounce_scene,
+                                 experimental_restitution_ratio, run_bounce)
+from warp_tumbler.coupling import fluid_grid_for
+from warp_tumbler.drag import towed_body_retraction
 from warp_tumbler.simulation import SimulationError
+
+
+def viscous_number(case, setup) -> float:
+    """nu dt / h^2 of a case's scene (the coupling's step dependence is set by it)."""
+    cfg = bounce_scene(case, setup)
+    return cfg.liquid.kinematic_viscosity * cfg.liquid.time_step / fluid_grid_for(cfg).spacing ** 2
 
 
 def main(argv=None):
@@ -46,8 +55,9 @@ def main(argv=None):
                    help="[liquid] hydrodynamics_in_contact = false: no liquid force while touching")
     p.add_argument("--cure", action="store_true",
                    help="the near-contact cure: --exclusion-gap-cells 2 --dry-contact (docs/VALIDATION.md)")
-    p.add_argument("--body-retraction", type=float, default=None,
-                   help="[liquid] body_retraction [cells] (default 0: off)")
+    p.add_argument("--body-retraction", default=None,
+                   help="[liquid] body_retraction [cells] (default 0: off), or 'auto': each case at the towed "
+                        "sphere's zero for its nu dt/h^2 (warp_tumbler.drag.towed_body_retraction)")
     p.add_argument("--tube-diameters", type=float, default=6.0, help="tube diameter / d")
     p.add_argument("--speed-margin", type=float, default=BounceSetup.speed_margin,
                    help="largest liquid speed / U the fluid step allows for (the exclusion lets the film's liquid "
@@ -71,8 +81,8 @@ def main(argv=None):
         overrides["liquid.exclusion_volume"] = args.exclusion_volume == "on"
     if args.dry_contact:
         overrides["liquid.hydrodynamics_in_contact"] = False
-    if args.body_retraction is not None:
-        overrides["liquid.body_retraction"] = args.body_retraction
+    if args.body_retraction not in (None, "auto"):
+        overrides["liquid.body_retraction"] = float(args.body_retraction)
     modes = {"on": (True,), "off": (False,), "both": (True, False)}[args.lubrication]
     device_name = f"{device} ({wp.get_device(device).name})"
     print(f"Gondret et al. 2002 bounces on {device_name}, d/h = {args.cells_per_diameter:g}, "
@@ -84,9 +94,13 @@ def main(argv=None):
             setup = BounceSetup(cells_per_diameter=args.cells_per_diameter, lubrication=lubrication,
                                 tube_diameters=args.tube_diameters, speed_margin=args.speed_margin,
                                 overrides=overrides)
+            if args.body_retraction == "auto":
+                setup = dataclasses.replace(setup, overrides={
+                    **overrides, "liquid.body_retraction": round(towed_body_retraction(viscous_number(case, setup)), 3)})
             record = {"bench": "gondret", "device": device_name, "case": case.name, "lubrication": lubrication,
                       "cells_per_diameter": args.cells_per_diameter, "tube_diameters": args.tube_diameters,
-                      "speed_margin": args.speed_margin, "overrides": overrides}
+                      "speed_margin": args.speed_margin, "overrides": setup.overrides,
+                      "viscous_number": viscous_number(case, setup)}
             try:
                 r = run_bounce(case, setup, device=device)
             except SimulationError as e:  # one case past its fluid step's limits: report it, run the rest
@@ -96,7 +110,8 @@ def main(argv=None):
                 continue
             measured_ratio = r.restitution_ratio
             print(f"{case.name}: lubrication {'on ' if lubrication else 'off'} grid {r.grid_shape} fluid dt "
-                  f"{r.fluid_dt:.3g} s, St {r.stokes:.1f} (case {case.stokes:g}), e/e_dry {measured_ratio:.3f} "
+                  f"{r.fluid_dt:.3g} s (nu dt/h^2 {record['viscous_number']:.2g}, body retraction "
+                  f"{setup.overrides.get('liquid.body_retraction', 0.0):g} h), St {r.stokes:.1f} (case {case.stokes:g}), e/e_dry {measured_ratio:.3f} "
                   f"(experiment {experimental_restitution_ratio(case.stokes):.3f} at St {case.stokes:g}, "
                   f"{experimental_restitution_ratio(r.stokes):.3f} at the measured St), "
                   f"{r.speed_at_two_cells:.3g} m/s at a gap of 2 h, rebound {r.rebound_speed:.3g} m/s "

@@ -173,3 +173,12 @@ class TowedSphere:
     def start_position(self) -> list[list[float]]:
         """Sphere centre at the start [m], shape (1, 3)."""
         return [[0.0, 0.0, self.start_gap * self.diameter]]
+
+
+def towed_body_retraction(viscous_number: float) -> float:
+    """[liquid] body_retraction [cells] that zeroed the towed sphere's drag error at this
+    nu dt/h^2 (Re 0.5, D = 4 d, d/h 4, against SN x Haberman; docs/notes/body_retraction.md):
+    delta* = -0.171 - 0.156 ln(nu dt/h^2), fitted over 0.0083-0.067 and extrapolated outside it,
+    clamped to [0, 1.5]. At Re 10 the zero lies ~0.2 h lower (docs/COUPLING.md, Body retraction):
+    a starting point for a calibration, not a law."""
+    return min(1.5, max(0.0, -0.171 - 0.156 * math.log(viscous_number)))
