@@ -446,3 +446,23 @@ def test_liquid_drum_ten_times_more_and_less_viscous_than_oil_is_stable(device, 
         assert s["pressure_residual"] <= cfg.liquid.pressure_tolerance
     # the drum did drive the liquid: the rim speed is reached near the wall
     assert interior_liquid_speed(sim, snapshots[-1]) > 0.8 * rim_speed
+
+
+def test_liquid_drum_with_half_radius_forced_bodies_is_stable(device):
+    """test_liquid_tiny with [liquid] body_retraction = 1.0 h: at d/h = 4 the liquid forcing sees
+    balls of half the beads' radius (1/8 of their mass; P3 adds the rest, docs/COUPLING.md, Body
+    retraction), while contacts keep the full radius: most of each bead's inertia and weight now
+    reaches it outside the liquid solve. Over 0.3 s (settled, spun up to 30 rpm) it must stay as
+    bounded as the unretracted drum: every check passes (worst dt/limit < 1; measured 0.30), no
+    overlap reaches 1% d (0.18%), none escape, beads never faster than 1.2 Omega R (0.86)."""
+    cfg = load_config("test_liquid_tiny", {"liquid.body_retraction": 1.0, "run.duration": 0.3,
+                                           "output.snapshot_interval": 0.05})
+    sim, snapshots = run_scene(cfg, device)
+    report = sim.stepper.solver.stability()
+    assert report.violations == 0 and report.worst_ratio < 1.0
+    assert sim.stepper.forced_mass_share.numpy() == pytest.approx(0.125, rel=1e-6)
+    rim_speed = cfg.drum.angular_velocity * cfg.drum.radius
+    for s in snapshots[1:]:
+        assert_contained(s, cfg)
+        assert s["max_overlap"] < 0.01 * cfg.particles.diameter
+        assert np.linalg.norm(s["velocity"], axis=1).max() < 1.2 * rim_speed
