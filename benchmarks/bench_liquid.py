@@ -36,8 +36,10 @@ def phase_floors(stepper, iterations: int, launches: dict) -> dict:
     correction (phi, beta, u rw: 40 B); forcing: alpha out per face, rho and mu out (20 B/cell);
     dem: the substeps' graph nodes (338 spheres move a few kB each)."""
     cells = stepper.grid.cell_count
-    mg = floor_estimate(stepper.grid, stepper.solver.pressure.level_shapes)
-    per_iteration = mg["mg_floor_us"] if stepper.solver.pressure.options.method == "multigrid" else mg["jacobi_floor_us"]
+    floors = floor_estimate(stepper.grid)
+    options = stepper.solver.pressure.options
+    per_iteration = (floors["multigrid"][options.multigrid_layout]["mg_floor_us"] if options.method == "multigrid"
+                     else floors["jacobi_floor_us"])
     bytes_floor = {"advance": 44 * cells, "pressure": 72 * cells, "forcing": 20 * cells, "dem": 0}
     out = {}
     for name, n in launches.items():
