@@ -20,6 +20,10 @@ leave out the forcing of sphere markers (and cut faces) closer than the gap to a
 sphere, and in P3 a touching sphere keeps its motion after the contacts plus its buoyant weight
 instead of the fit (docs/VALIDATION.md, the Gondret bounces).
 
+Body retraction ([liquid] body_retraction; off by default): P2 and P3 force a ball of r - delta
+instead of the sphere (alpha, volume force, rigid fit, markers), and P3 moves the whole sphere by
+that ball's share of the fitted change plus the shell's buoyant weight (docs/COUPLING.md).
+
 docs/COUPLING.md gives the reasons for this order. A block is two fluid steps (the liquid states
 ping-pong a -> b -> a), captured once as a graph.
 
