@@ -20,17 +20,9 @@ import warp as wp
 
 from bench_common import emit  # noqa: E402  (a sibling script module)
 
-from warp_tumbler.bounce import (GONDRET_CASES, STEEL_RESTITUTION, BounceSetup, bounce_scene,
-                                 experimental_restitution_ratio, run_bounce)
-from warp_tumbler.coupling import fluid_grid_for
-from warp_tumbler.drag import towed_body_retraction
+from warp_tumbler.bounce import (GONDRET_CASES, STEEL_RESTITUTION, BounceSetup, experimental_restitution_ratio,
+                                 run_bounce, viscous_number, with_towed_body_retraction)
 from warp_tumbler.simulation import SimulationError
-
-
-def viscous_number(case, setup) -> float:
-    """nu dt / h^2 of a case's scene (the coupling's step dependence is set by it)."""
-    cfg = bounce_scene(case, setup)
-    return cfg.liquid.kinematic_viscosity * cfg.liquid.time_step / fluid_grid_for(cfg).spacing ** 2
 
 
 def main(argv=None):
@@ -95,8 +87,7 @@ def main(argv=None):
                                 tube_diameters=args.tube_diameters, speed_margin=args.speed_margin,
                                 overrides=overrides)
             if args.body_retraction == "auto":
-                setup = dataclasses.replace(setup, overrides={
-                    **overrides, "liquid.body_retraction": round(towed_body_retraction(viscous_number(case, setup)), 3)})
+                setup = with_towed_body_retraction(case, setup)
             record = {"bench": "gondret", "device": device_name, "case": case.name, "lubrication": lubrication,
                       "cells_per_diameter": args.cells_per_diameter, "tube_diameters": args.tube_diameters,
                       "speed_margin": args.speed_margin, "overrides": setup.overrides,

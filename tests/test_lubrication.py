@@ -338,18 +338,12 @@ def test_gondret_stokes_100_rebounds_as_measured_with_body_retraction(device):
     e/e_dry 0.713 (measured), against the experiment's exp(-35/100) = 0.705. Bound: within 15% of
     the experiment, the scatter of Gondret et al.'s data about their master curve at this St, and
     far from both the unretracted 0 and a dry bounce (1)."""
-    from warp_tumbler.bounce import GONDRET_CASES, BounceSetup, bounce_scene, experimental_restitution_ratio, run_bounce
-    from warp_tumbler.coupling import fluid_grid_for
-    from warp_tumbler.drag import towed_body_retraction
+    from warp_tumbler.bounce import (GONDRET_CASES, BounceSetup, experimental_restitution_ratio, run_bounce,
+                                     with_towed_body_retraction)
 
     case = GONDRET_CASES[1]
-    plain = BounceSetup(cells_per_diameter=4.0, lubrication=True)
-    cfg = bounce_scene(case, plain)
-    viscous_number = cfg.liquid.kinematic_viscosity * cfg.liquid.time_step / fluid_grid_for(cfg).spacing ** 2
-    retraction = towed_body_retraction(viscous_number)
-    assert retraction == pytest.approx(1.076, abs=0.01)
-    setup = BounceSetup(cells_per_diameter=4.0, lubrication=True,
-                        overrides={"liquid.body_retraction": round(retraction, 3)})
+    setup = with_towed_body_retraction(case, BounceSetup(cells_per_diameter=4.0, lubrication=True))
+    assert setup.overrides["liquid.body_retraction"] == pytest.approx(1.076, abs=0.01)
     result = run_bounce(case, setup, device=device)
     expected = experimental_restitution_ratio(case.stokes)
     assert result.touched

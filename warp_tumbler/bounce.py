@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import time as wallclock
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -118,6 +118,23 @@ def bounce_scene(case: GondretCase, setup: BounceSetup) -> Config:
         section, key = dotted.split(".", 1)
         data.setdefault(section, {})[key] = value
     return config_from_dict(data)
+
+
+def viscous_number(case: GondretCase, setup: BounceSetup) -> float:
+    """nu dt / h^2 of the bounce's scene: the coupling's step dependence is set by it."""
+    from warp_tumbler.coupling import fluid_grid_for
+
+    cfg = bounce_scene(case, setup)
+    return cfg.liquid.kinematic_viscosity * cfg.liquid.time_step / fluid_grid_for(cfg).spacing ** 2
+
+
+def with_towed_body_retraction(case: GondretCase, setup: BounceSetup) -> BounceSetup:
+    """The setup with [liquid] body_retraction at the towed sphere's zero for the case's nu dt/h^2
+    (warp_tumbler.drag.towed_body_retraction; bench_gondret.py --body-retraction auto)."""
+    from warp_tumbler.drag import towed_body_retraction
+
+    retraction = round(towed_body_retraction(viscous_number(case, setup)), 3)
+    return replace(setup, overrides={**setup.overrides, "liquid.body_retraction": retraction})
 
 
 @dataclass(kw_only=True)
