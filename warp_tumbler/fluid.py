@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from warp_tumbler.determinism import deterministic_mode
 from warp_tumbler.kernels import grid as gk
 from warp_tumbler.kernels import multigrid as mgk
 from warp_tumbler.kernels import pressure as pk
@@ -337,8 +338,7 @@ class PressureSolver:
         self._scalars = wp.zeros(pk.SCALAR_COUNT, dtype=wp.float64, device=self.device)
         # the scalars read by the kernels that also accumulate (pressure.py, KNOWN): a copy in
         # Warp's deterministic mode, which refuses a read of an accumulated array; else the same
-        deterministic = wp.get_module_options(pk)["deterministic"] != wp.DeterministicMode.NOT_GUARANTEED
-        self._known = wp.zeros_like(self._scalars) if deterministic else self._scalars
+        self._known = wp.zeros_like(self._scalars) if deterministic_mode() != "off" else self._scalars
         self._counters = wp.zeros(pk.COUNTER_COUNT, dtype=wp.int32, device=self.device)
         self._keep_going = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._n = wp.vec3i(*n)
