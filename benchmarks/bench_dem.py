@@ -66,7 +66,7 @@ def bench_drum(args):
         "max_overlap_over_d": max_overlap / cfg.particles.diameter,
         "contacts": sim.stepper.contact_count(), "overrides": args.set,
         "mean_listed_neighbours": float(sim.state.neighbour_count.numpy().mean()),
-        "lanes": sim.stepper.contact_lanes,
+        "lanes": sim.stepper.contact_lanes, "fast_math": args.fast_math,
     }, args.out)
 
 
@@ -134,9 +134,16 @@ def main(argv=None):
         q.add_argument("--no-graph", action="store_true")
         q.add_argument("--lanes", type=int, default=0, choices=(0, 1, 2, 4, 8, 16),
                        help="threads per sphere in the substep kernel (0: by sphere count, warp_tumbler.stepper.contact_lanes)")
+        q.add_argument("--fast-math", action="store_true",
+                       help="compile the substep kernels with CUDA fast math (a probe of the contact chain's arithmetic)")
         q.add_argument("--out", default=None)
     args = p.parse_args(argv)
     wp.init()
+    if args.fast_math:
+        from warp_tumbler.kernels import dem
+
+        for kernel in (dem.dem_substep, dem.dem_substep_lanes):  # each its own ("unique") module
+            kernel.module.options["fast_math"] = True
     {"drum": bench_drum, "large": bench_large}[args.what](args)
 
 

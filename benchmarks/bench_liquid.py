@@ -55,6 +55,8 @@ class PhaseTimer:
     def __init__(self):
         self.ms = defaultdict(float)
         self.launches = defaultdict(int)
+        self.kernel_ms = defaultdict(float)  # (phase, kernel name) -> ms: where inside a phase the time goes
+        self.kernel_launches = defaultdict(int)
         self.active = False
 
     @contextlib.contextmanager
@@ -66,6 +68,8 @@ class PhaseTimer:
             for r in wp.timing_end():
                 self.ms[name] += r.elapsed
                 self.launches[name] += 1
+                self.kernel_ms[name, r.name] += r.elapsed
+                self.kernel_launches[name, r.name] += 1
 
 
 def main(argv=None):
@@ -75,6 +79,7 @@ def main(argv=None):
     p.add_argument("--warm", type=float, default=0.4, help="simulated s of rotation before timing")
     p.add_argument("--measure", type=float, default=1.0, help="simulated s timed (graph replay)")
     p.add_argument("--profile-blocks", type=int, default=3, help="eager blocks under CUDA activity timing")
+    p.add_argument("--top-kernels", type=int, default=25, help="kernels listed by GPU time in the phase split")
     p.add_argument("--device", default=None)
     p.add_argument("--out", default=None)
     p.add_argument("--deterministic", action="store_true", help="Warp's run-to-run deterministic liquid kernels")
@@ -103,7 +108,7 @@ def main(argv=None):
     stats = stepper.pressure_stats()
     fluid_steps = 2 * blocks
 
-    phases = {}
+    phases, top_kernels = {}, []
     if wp.get_device(device).is_cuda and args.profile_blocks > 0:
         timer = PhaseTimer()
         stepper.phase_timer = timer
@@ -121,6 +126,12 @@ def main(argv=None):
                          "floor_ms_per_step": 1e-3 * floors[name], "fraction_of_floor": 1e-3 * floors[name] / (ms / steps)}
                   for name, ms in timer.ms.items()}
         stepper.phase_timer = None
+        kernels = sorted(timer.kernel_ms.items(), key=lambda item: -item[1])
+        top_kernels = [{"phase": phase, "kernel": kernel, "gpu_us_per_step": 1e3 * ms / steps,
+                        "launches_per_step": timer.kernel_launches[phase, kernel] / steps}
+                       for (phase, kernel), ms in kernels[:args.top_kernels]]
+        for row in top_kernels:
+            print(f"# {row['phase']:9s} {row['gpu_us_per_step']:8.1f} us/step {row['launches_per_step']:6.1f} launches  {row['kernel']}")
     speeds = np.linalg.norm(sim.state.velocity.numpy(), axis=1)
     result = {
         "bench": "liquid", "scene": args.scene, "device": device_label(device), "deterministic": args.deterministic,
@@ -133,6 +144,7 @@ def main(argv=None):
         "max_sphere_speed": float(speeds.max()), "phases": phases,
         "phase_gpu_ms_sum": sum(v["gpu_ms_per_step"] for v in phases.values()),
         "launches_per_step": sum(v["launches_per_step"] for v in phases.values()),
+        "top_kernels": top_kernels,
     }
     emit(result, args.out)
 

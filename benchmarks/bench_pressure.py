@@ -243,7 +243,7 @@ def floor_estimate(grid: FluidGrid) -> dict:
 
 def multigrid_variants(layout: str) -> list[dict]:
     """MG-PCG option sets timed by ``solves``: V(1,1) in each layout asked for, then fused variants
-    (V(2,2); the block from the 38 x 38 x 10 level; a 256-thread block)."""
+    (V(2,2); the block from the 38 x 38 x 10 level; a 256-thread block), and the separate layout's V(2,2)."""
     variants = []
     if layout in ("both", "separate"):
         variants.append(dict(multigrid_layout="separate"))
@@ -251,6 +251,8 @@ def multigrid_variants(layout: str) -> list[dict]:
         variants += [dict(multigrid_layout="fused"), dict(multigrid_layout="fused", smoothing_sweeps=2),
                      dict(multigrid_layout="fused", coarse_block_cells=16384), dict(multigrid_layout="fused", coarse_block_lanes=256),
                      dict(multigrid_layout="fused", coarse_block_cells=0)]
+    if layout in ("both", "separate"):
+        variants.append(dict(multigrid_layout="separate", smoothing_sweeps=2))
     return variants
 
 
