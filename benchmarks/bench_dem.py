@@ -4,6 +4,7 @@ Prints what ran, on which device, and accuracy beside speed. (CPU-GPU agreement:
 
     python benchmarks/bench_dem.py drum  --scene air_5rpm --device cuda:0
     python benchmarks/bench_dem.py large --count 100000 --device cuda:0
+    python benchmarks/bench_dem.py anatomy --device cuda:0    # a substep's launch and reductions alone
 
 Each prints one JSON line (prefixed 'RESULT ') and, with --out, appends it to a JSON-lines file.
 """
@@ -70,6 +71,60 @@ def bench_drum(args):
     }, args.out)
 
 
+@wp.kernel(enable_backward=False)
+def probe_empty(out: wp.array(dtype=wp.vec3)):
+    i, lane = wp.tid()
+    if i < 0:  # never: the launch alone
+        out[0] = wp.vec3(float(lane))
+
+
+@wp.kernel(enable_backward=False)
+def probe_reductions(values: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.vec3)):
+    """The substep's three block reductions (force, torque, largest overlap) and lane 0's write, no contacts."""
+    i, lane = wp.tid()
+    force = values[i] * float(lane)
+    torque = values[i] + wp.vec3(float(lane))
+    largest = float(lane)
+    force = wp.tile_sum(wp.tile(force, preserve_type=True))[0]
+    torque = wp.tile_sum(wp.tile(torque, preserve_type=True))[0]
+    largest = wp.tile_max(wp.tile(largest))[0]
+    if lane == 0:
+        out[i] = force + torque + wp.vec3(largest)
+
+
+def bench_anatomy(args):
+    """What a 16-lane substep's 8 us is made of, on the seed drum's 338 x lanes threads: a launch of the
+    same shape that does nothing, then one doing only the three block reductions, each as graph
+    replays of 200 launches (the real substep beside them: `drum`)."""
+    device = args.device
+    spheres, lanes, repeats = 338, args.lanes or 16, 200
+    values = wp.full(spheres, wp.vec3(1.0, 2.0, 3.0), dtype=wp.vec3, device=device)
+    out = wp.zeros(spheres, dtype=wp.vec3, device=device)
+    cases = {"empty launch": (probe_empty, [out]), "three block reductions": (probe_reductions, [values, out])}
+    rows = {}
+    for name, (kernel, arguments) in cases.items():
+        def launches():
+            for _ in range(repeats):
+                wp.launch_tiled(kernel, dim=[spheres], block_dim=lanes, inputs=arguments, device=device)
+        launches()  # compile
+        wp.synchronize_device(device)
+        if wp.get_device(device).is_cuda:
+            with wp.ScopedCapture(device) as capture:
+                launches()
+            run = lambda: wp.capture_launch(capture.graph)  # noqa: E731
+        else:
+            run = launches
+        run()
+        wp.synchronize_device(device)
+        start = time.perf_counter()
+        for _ in range(5):
+            run()
+        wp.synchronize_device(device)
+        rows[name] = 1e6 * (time.perf_counter() - start) / (5 * repeats)
+    emit({"bench": "anatomy", "device": device_label(device), "spheres": spheres, "lanes": lanes,
+          "us_per_launch": rows}, args.out)
+
+
 def large_scene(count: int, *, fill_fraction: float = 0.3):
     """`count` seed beads in a drum of the seed's diameter, made long enough for `fill_fraction`."""
     seed = load_config("air_5rpm")
@@ -129,7 +184,8 @@ def main(argv=None):
     g.add_argument("--count", type=int, default=100_000)
     g.add_argument("--substeps", type=int, default=2000)
     g.add_argument("--warm", type=float, default=0.06, help="simulated s before timing (bed forms)")
-    for q in (d, g):
+    a = sub.add_parser("anatomy")
+    for q in (d, g, a):
         q.add_argument("--device", default="cuda:0" if wp.is_cuda_available() else "cpu")
         q.add_argument("--no-graph", action="store_true")
         q.add_argument("--lanes", type=int, default=0, choices=(0, 1, 2, 4, 8, 16),
@@ -144,7 +200,7 @@ def main(argv=None):
 
         for kernel in (dem.dem_substep, dem.dem_substep_lanes):  # each its own ("unique") module
             kernel.module.options["fast_math"] = True
-    {"drum": bench_drum, "large": bench_large}[args.what](args)
+    {"drum": bench_drum, "large": bench_large, "anatomy": bench_anatomy}[args.what](args)
 
 
 if __name__ == "__main__":
