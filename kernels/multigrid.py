@@ -29,7 +29,7 @@ solver, for the node and byte counts):
   (``NB_FROM_ZERO``). (b) Prolongation and the first post-smoothing half sweep are one kernel: after
   P x_coarse is added, the black sweep overwrites every black cell from its red neighbours, so only
   the red cells' prolonged values are ever read, and they are formed on the fly (``NB_PROLONGED``);
-  the next red sweep overwrites the red cells. (c) The finest level's last red sweep accumulates
+  the next red sweep overwrites the red cells. (c) The finest level's last red sweep reduces
   CG's r.z (``smooth_red_black_dot``). (d) The coarse end of the hierarchy (levels of a few thousand
   cells, launch-bound) runs as one block of threads (``coarse_vcycle``), its phases separated by
   block barriers instead of graph nodes. Each cell value is computed by the same operations in the
@@ -208,11 +208,12 @@ smooth_prolonged_black = make_smooth(PHASE_PROLONGED_BLACK)
 
 @wp.kernel
 def smooth_red_black_dot(
-    stride: int, n: wp.vec3i, color: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x: Array3, scalars: wp.array(dtype=wp.float64)
+    stride: int, n: wp.vec3i, color: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x: Array3, partials: wp.array2d(dtype=wp.float64)
 ):
-    """The finest level's last half sweep (b = CG's r, x = z) and scalars[S_RZ] += r.z in the same
-    pass: a thread reads z at a cell of the other colour (final already) or at the cell it has just
-    updated. Launched tiled with a grid stride over the cells (the order of pressure.dot_rz)."""
+    """The finest level's last half sweep (b = CG's r, x = z) and partials[S_RZ, block] = the
+    block's r.z in the same pass (pressure.py, PARTIALS): a thread reads z at a cell of the other
+    colour (final already) or at the cell it has just updated. Launched tiled with a grid stride over
+    the cells (the order of pressure.dot_rz)."""
     block, lane = wp.tid()
     value = wp.float64(0.0)
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
@@ -221,7 +222,7 @@ def smooth_red_black_dot(
         value += wp.float64(b[c[0], c[1], c[2]]) * wp.float64(x[c[0], c[1], c[2]])
     total = block_sum(value)
     if lane == 0:
-        wp.atomic_add(scalars, S_RZ, total)
+        partials[S_RZ, block] = total
 
 
 @wp.func

@@ -13,23 +13,25 @@ relative residual |r|/|b| is the ratio of the divergence left to the divergence 
 
 Precision. The solution phi is float64 and the operator is evaluated in float64; r, p, q, the
 preconditioner and the coefficients are float32; every dot product is accumulated in float64 (block
-sums of float64 tiles, then one float64 atomic per block) and alpha, beta stay float64 on the
-device. Why: the exact solution rounded to float32 already has a relative residual of ~eps N^2 /
+sums of float64 tiles, then one float64 partial per block, see PARTIALS) and alpha, beta stay float64
+on the device. Why: the exact solution rounded to float32 already has a relative residual of ~eps N^2 /
 pi^2 |x|/|b| for smooth right-hand sides (measured 1e-6 at 16^3, 6e-6 at 32^3, ~1e-4 expected at
 the seed's 152 x 152 x 37), so a float32 phi cannot show 1e-6. r, p, q may stay float32 because
 each is only ever perturbed relative to its own size.
 
-CG layout (one solve; all scalars live on the device, so the loop runs under wp.capture_while):
-    sum_cells(b)                      -> S_SUM_B
-    begin_solve    b -= mean(b); |b|^2; warm start: q = A x0, x0.b, x0.A x0
+CG layout (one solve; all scalars live on the device, so the loop runs under wp.capture_while;
+[sum] is a sum_partials launch, see PARTIALS):
+    sum_cells(b) [sum]                -> S_SUM_B
+    begin_solve [sum]  b -= mean(b); |b|^2; warm start: q = A x0, x0.b, x0.A x0
     start_solve    x = s x0 (s = x0.b / x0.A x0, the A-norm-optimal multiple); r = b - s q
-    init_scalars   convergence flag, counters
-    loop body:     [z = M r (multigrid) ; dot_rz]  update_direction  apply_operator_dot
-                   update_solution  replace_residual  iterate_scalars
-In the fused multigrid layout (multigrid.py) the V-cycle's last half sweep accumulates r.z and
+    init_scalars   its sums; convergence flag, counters
+    loop body:     [z = M r (multigrid) ; dot_rz [sum]]  update_direction  apply_operator_dot [sum]
+                   update_solution [sum of r.r]  replace_residual  iterate_scalars (the other sums)
+In the fused multigrid layout (multigrid.py) the V-cycle's last half sweep reduces r.z and
 dot_rz is not launched. The Jacobi preconditioner is fused: z = r / diag is formed inside
 update_direction and the next r.z inside update_solution, so Jacobi-PCG costs three full-grid
-kernels per iteration (plus the mostly idle replace_residual and the one-thread iterate_scalars).
+kernels per iteration (plus the mostly idle replace_residual, two one-block sums and the one-block
+iterate_scalars).
 
 Flexible (Polak-Ribiere) CG: beta = (r_{k+1}.z_{k+1} - r_{k+1}.z_k) / (r_k.z_k). For an exactly
 symmetric fixed M it equals the usual r_{k+1}.z_{k+1} / r_k.z_k (r_{k+1}.z_k = 0), but it stays
@@ -59,12 +61,13 @@ wp.set_module_options({"enable_backward": False})
 Array3 = wp.array3d(dtype=wp.float32)
 Array3d = wp.array3d(dtype=wp.float64)
 
-# slots of the float64 scalar buffer
+# slots of the float64 scalar buffer (each holds a finished sum; the rows of ``partials`` of the
+# same index hold the per-block sums of the reductions into it, see PARTIALS)
 S_RZ = wp.constant(0)  # r.z of the current iteration
 S_RZ_OLD = wp.constant(1)  # r.z of the previous iteration (0 before the first)
-S_RZ_NEXT = wp.constant(2)  # r.z accumulated by update_solution (Jacobi)
+S_RZ_NEXT = wp.constant(2)  # r.z reduced by start_solve / update_solution (Jacobi)
 S_PQ = wp.constant(3)  # p.Ap
-S_RR = wp.constant(4)  # r.r being accumulated
+S_RR = wp.constant(4)  # r.r of the last start_solve / update_solution
 S_BB = wp.constant(5)  # |b|^2 after mean removal, of the current (last) solve
 S_SUM_B = wp.constant(6)  # sum of b before mean removal
 S_XB = wp.constant(7)  # x0.b (warm start)
@@ -72,14 +75,14 @@ S_XAX = wp.constant(8)  # x0.A x0 (warm start)
 S_SUM_X = wp.constant(9)  # sum of the solution of the last iteration (mean removal at the end)
 S_RR_LAST = wp.constant(10)  # r.r after the last iteration
 S_RR_INIT = wp.constant(11)  # r.r of the initial guess
-S_SUM_R = wp.constant(12)  # sum of r being accumulated
+S_SUM_R = wp.constant(12)  # sum of r of the last start_solve / update_solution
 S_MEAN_R = wp.constant(13)  # mean of the current r: float32 round-off, removed before restriction
-S_RZ_CROSS = wp.constant(14)  # r_{k+1}.z_k accumulated by update_solution (flexible CG)
+S_RZ_CROSS = wp.constant(14)  # r_{k+1}.z_k reduced by update_solution (flexible CG)
 S_RZ_CROSS_LAST = wp.constant(15)  # r_k.z_{k-1}, used by update_direction
-S_RR_TRUE = wp.constant(16)  # |b - A x|^2, accumulated when the recursion reports convergence
+S_RR_TRUE = wp.constant(16)  # |b - A x|^2, reduced when the recursion reports convergence
 S_RZ_TRUE = wp.constant(17)  # its r.z for Jacobi
-S_SUM_X_NEXT = wp.constant(18)  # sum of x being accumulated (start_solve, update_solution)
-S_BB_NEXT = wp.constant(19)  # |b|^2 being accumulated by begin_solve
+S_SUM_X_NEXT = wp.constant(18)  # sum of the x just written (start_solve, update_solution)
+S_BB_NEXT = wp.constant(19)  # |b|^2 reduced by begin_solve (S_BB once the solve starts)
 SCALAR_COUNT = 20
 
 # slots of the int32 counter buffer
@@ -121,9 +124,9 @@ def cell_of(index: int, n: wp.vec3i) -> wp.vec3i:
 
 @wp.func
 def block_sum(value: wp.float64) -> wp.float64:
-    """Sum of ``value`` over the threads of the block (float64 tile reduction). The reducing kernels
-    are launched with a few blocks per SM and loop over cells with a grid stride, so each block
-    reduces and issues its float64 atomics once, not once per 256 cells."""
+    """Sum of ``value`` over the threads of the block (float64 tile reduction; valid in lane 0). The
+    reducing kernels are launched with a few blocks per SM and loop over cells with a grid stride,
+    so each block reduces and writes its float64 partials once, not once per 256 cells (PARTIALS)."""
     return wp.tile_sum(wp.tile(value))[0]
 
 
@@ -169,25 +172,55 @@ def inverse_diagonal(beta_x: Array3, beta_y: Array3, beta_z: Array3, diag_inv: A
 # --- CG ------------------------------------------------------------------------------------
 
 
-# KNOWN. The four kernels that both read scalars and accumulate others (begin_solve, start_solve,
-# update_solution, replace_residual) take the slots they read as a separate array ``known``. It is
-# ``scalars`` itself normally; Warp's deterministic mode (warp_tumbler/determinism.py) refuses to
-# compile a kernel that reads an array it also accumulates into with atomics (the reduction runs
-# after the kernel, so a read would see another order), so there ``known`` is a copy of
-# ``scalars`` taken by copy_scalars just before. The slots read and the slots accumulated are
-# disjoint in each of the four, so the copy holds the same values: the results are the same.
+# PARTIALS. A reducing kernel does not add its block sums into ``scalars`` with atomics (on CUDA
+# blocks finish in any order, so the float64 sum would differ by rounding from run to run; that
+# can flip an iteration count). Each block writes its sum to ``partials[slot, block]`` instead,
+# and the consumer sums the row in a fixed order (sum_partials, or the one-block scalar kernels
+# init_scalars and iterate_scalars): lane l of one block adds blocks l, l + lanes, ... in turn,
+# then a tile_sum over the lanes (a fixed tree for a fixed block_dim). Run to run deterministic
+# without Warp's DeterministicMode and no sort. On the CPU (one lane) the row is added in block
+# order from 0, the order the atomics had there. Every partial of a row is rewritten by each
+# launch of its kernel (all reducing kernels run the same number of blocks), so nothing is reset.
+# A kernel reads only finished sums in ``scalars`` and writes only ``partials``: no read of an
+# array it accumulates into.
+
+PARTIAL_SLOTS = wp.constant(4)  # slots one sum_partials launch finishes at most
+
+
+@wp.func
+def sum_partial_rows(partials: wp.array2d(dtype=wp.float64), slots: wp.vec4i, count: int, lane: int) -> wp.vec4d:
+    """Sums of rows slots[0 .. count-1] of ``partials`` over the blocks, in the fixed order of
+    PARTIALS (valid in lane 0). One tile reduction of a 4-vector for up to four slots: one tree,
+    not four. Called by every lane of a one-block launch."""
+    total = wp.vec4d()
+    for block in range(lane, partials.shape[1], wp.block_dim()):
+        for a in range(PARTIAL_SLOTS):
+            if a < count:
+                total[a] = total[a] + partials[slots[a], block]
+    return wp.tile_sum(wp.tile(total, preserve_type=True))[0]
+
+
+@wp.func
+def finish_sums(partials: wp.array2d(dtype=wp.float64), slots: wp.vec4i, count: int, scalars: wp.array(dtype=wp.float64), lane: int):
+    """scalars[slots[a]] = the sum of its partials row, for a < count (every lane calls; lane 0 writes)."""
+    total = sum_partial_rows(partials, slots, count, lane)
+    if lane == 0:
+        for a in range(PARTIAL_SLOTS):
+            if a < count:
+                scalars[slots[a]] = total[a]
 
 
 @wp.kernel
-def copy_scalars(scalars: wp.array(dtype=wp.float64), known: wp.array(dtype=wp.float64)):
-    """known = scalars (one thread per slot): the read-only copy of KNOWN for deterministic mode."""
-    i = wp.tid()
-    known[i] = scalars[i]
+def sum_partials(partials: wp.array2d(dtype=wp.float64), slots: wp.vec4i, count: int, scalars: wp.array(dtype=wp.float64)):
+    """scalars[slots[a]] = sum over blocks of partials[slots[a], :] for a < count (PARTIALS).
+    Launched tiled, one block: the finished sums a full-grid kernel reads next."""
+    _block, lane = wp.tid()
+    finish_sums(partials, slots, count, scalars, lane)
 
 
 @wp.kernel
-def sum_cells(stride: int, n: wp.vec3i, a: Array3, scalars: wp.array(dtype=wp.float64), slot: int):
-    """scalars[slot] += sum of a over all cells (launched tiled)."""
+def sum_cells(stride: int, n: wp.vec3i, a: Array3, partials: wp.array2d(dtype=wp.float64), slot: int):
+    """partials[slot, block] = the block's sum of a (launched tiled; PARTIALS)."""
     block, lane = wp.tid()
     value = wp.float64(0.0)
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
@@ -195,7 +228,7 @@ def sum_cells(stride: int, n: wp.vec3i, a: Array3, scalars: wp.array(dtype=wp.fl
         value += wp.float64(a[c[0], c[1], c[2]])
     total = block_sum(value)
     if lane == 0:
-        wp.atomic_add(scalars, slot, total)
+        partials[slot, block] = total
 
 
 @wp.kernel
@@ -209,14 +242,14 @@ def begin_solve(
     x0: Array3d,
     b: Array3,
     q: Array3,
-    known: wp.array(dtype=wp.float64),
     scalars: wp.array(dtype=wp.float64),
+    partials: wp.array2d(dtype=wp.float64),
 ):
     """b -= mean(b) (projects b onto the range of A); |b|^2; for a warm start q = A x0 and the
-    dots x0.b, x0.A x0 that scale it. Launched tiled. ``known``: the scalars read (see KNOWN)."""
+    dots x0.b, x0.A x0 that scale it. Launched tiled; the sums go to ``partials`` (PARTIALS)."""
     block, lane = wp.tid()
     count = n[0] * n[1] * n[2]
-    mean = float(known[S_SUM_B] / wp.float64(count))
+    mean = float(scalars[S_SUM_B] / wp.float64(count))
     bb = wp.float64(0.0)
     xb = wp.float64(0.0)
     xax = wp.float64(0.0)
@@ -234,9 +267,9 @@ def begin_solve(
     xb = block_sum(xb)
     xax = block_sum(xax)
     if lane == 0:
-        wp.atomic_add(scalars, S_BB_NEXT, bb)
-        wp.atomic_add(scalars, S_XB, xb)
-        wp.atomic_add(scalars, S_XAX, xax)
+        partials[S_BB_NEXT, block] = bb
+        partials[S_XB, block] = xb
+        partials[S_XAX, block] = xax
 
 
 @wp.kernel
@@ -249,24 +282,24 @@ def start_solve(
     b: Array3,
     q: Array3,
     diag_inv: Array3,
-    known: wp.array(dtype=wp.float64),
     scalars: wp.array(dtype=wp.float64),
+    partials: wp.array2d(dtype=wp.float64),
     # outputs
     x: Array3d,
     r: Array3,
 ):
     """x = s x0 with s = x0.b / x0.A x0 (0 for a cold start): the multiple of the last solution
     closest to the answer in the A-norm, so a warm start never does worse than a cold one;
-    r = b - s A x0; accumulates r.r, sum r, sum x (and r.z for Jacobi). ``x`` may alias ``x0``.
-    Launched tiled. ``known``: the scalars read (see KNOWN)."""
+    r = b - s A x0; reduces r.r, sum r, sum x (and r.z for Jacobi) into ``partials``. ``x`` may
+    alias ``x0``. Launched tiled."""
     block, lane = wp.tid()
     rr = wp.float64(0.0)
     rz = wp.float64(0.0)
     rsum = wp.float64(0.0)
     xsum = wp.float64(0.0)
     s = wp.float64(0.0)
-    if warm_start != 0 and known[S_XAX] > wp.float64(0.0):
-        s = known[S_XB] / known[S_XAX]
+    if warm_start != 0 and scalars[S_XAX] > wp.float64(0.0):
+        s = scalars[S_XB] / scalars[S_XAX]
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
         c = cell_of(index, n)
         rc = b[c[0], c[1], c[2]]
@@ -286,24 +319,22 @@ def start_solve(
     rsum = block_sum(rsum)
     xsum = block_sum(xsum)
     if lane == 0:
-        wp.atomic_add(scalars, S_RR, rr)
-        wp.atomic_add(scalars, S_RZ_NEXT, rz)
-        wp.atomic_add(scalars, S_SUM_R, rsum)
-        wp.atomic_add(scalars, S_SUM_X_NEXT, xsum)
+        partials[S_RR, block] = rr
+        partials[S_RZ_NEXT, block] = rz
+        partials[S_SUM_R, block] = rsum
+        partials[S_SUM_X_NEXT, block] = xsum
 
 
 @wp.func
 def roll_residual_mean(n: wp.vec3i, scalars: wp.array(dtype=wp.float64)):
-    """Mean of the r just accumulated, for the preconditioner; resets the accumulator."""
+    """Mean of the r just reduced (S_SUM_R finished), for the preconditioner."""
     scalars[S_MEAN_R] = scalars[S_SUM_R] / wp.float64(n[0] * n[1] * n[2])
-    scalars[S_SUM_R] = wp.float64(0.0)
 
 
 @wp.func
 def roll_solution_sum(scalars: wp.array(dtype=wp.float64)):
-    """Sum of the x just written (the final one after the loop); resets the accumulator."""
+    """Sum of the x just written (S_SUM_X_NEXT finished; the final one after the loop)."""
     scalars[S_SUM_X] = scalars[S_SUM_X_NEXT]
-    scalars[S_SUM_X_NEXT] = wp.float64(0.0)
 
 
 @wp.kernel
@@ -311,31 +342,26 @@ def init_scalars(
     n: wp.vec3i,
     tolerance_sq: wp.float64,
     max_iterations: int,
+    partials: wp.array2d(dtype=wp.float64),
     scalars: wp.array(dtype=wp.float64),
     counters: wp.array(dtype=wp.int32),
     keep_going: wp.array(dtype=wp.int32),
 ):
-    """One thread, before the loop: convergence flag of the initial guess; resets accumulators
-    (every slot a kernel accumulates into is reset by the scalar kernel that consumes it)."""
+    """One block, before the loop: finishes start_solve's sums (PARTIALS); convergence flag of the
+    initial guess, counters. Launched tiled, dim 1."""
+    _block, lane = wp.tid()
+    finish_sums(partials, wp.vec4i(S_RR, S_RZ_NEXT, S_SUM_R, S_SUM_X_NEXT), 4, scalars, lane)
+    if lane != 0:
+        return
     scalars[S_BB] = scalars[S_BB_NEXT]
-    scalars[S_BB_NEXT] = wp.float64(0.0)
     rr = scalars[S_RR]
     scalars[S_RR_INIT] = rr
     scalars[S_RR_LAST] = rr
     scalars[S_RZ] = scalars[S_RZ_NEXT]
     scalars[S_RZ_OLD] = wp.float64(0.0)
-    scalars[S_RZ_NEXT] = wp.float64(0.0)
-    scalars[S_RZ_CROSS] = wp.float64(0.0)
     scalars[S_RZ_CROSS_LAST] = wp.float64(0.0)
-    scalars[S_RR] = wp.float64(0.0)
-    scalars[S_PQ] = wp.float64(0.0)
-    scalars[S_SUM_B] = wp.float64(0.0)
-    scalars[S_XB] = wp.float64(0.0)
-    scalars[S_XAX] = wp.float64(0.0)
-    scalars[S_SUM_X] = wp.float64(0.0)
     roll_residual_mean(n, scalars)
-    scalars[S_RR_TRUE] = wp.float64(0.0)
-    scalars[S_RZ_TRUE] = wp.float64(0.0)
+    roll_solution_sum(scalars)  # x = s x0 is the answer if no iteration runs
     counters[C_ITER] = 0
     counters[C_SOLVES] = counters[C_SOLVES] + 1
     go = 1
@@ -345,8 +371,8 @@ def init_scalars(
 
 
 @wp.kernel
-def dot_rz(stride: int, n: wp.vec3i, r: Array3, z: Array3, scalars: wp.array(dtype=wp.float64)):
-    """scalars[S_RZ] += r.z (multigrid-preconditioned CG). Launched tiled."""
+def dot_rz(stride: int, n: wp.vec3i, r: Array3, z: Array3, partials: wp.array2d(dtype=wp.float64)):
+    """partials[S_RZ, block] = the block's r.z (multigrid-preconditioned CG). Launched tiled."""
     block, lane = wp.tid()
     value = wp.float64(0.0)
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
@@ -354,7 +380,7 @@ def dot_rz(stride: int, n: wp.vec3i, r: Array3, z: Array3, scalars: wp.array(dty
         value += wp.float64(r[c[0], c[1], c[2]]) * wp.float64(z[c[0], c[1], c[2]])
     total = block_sum(value)
     if lane == 0:
-        wp.atomic_add(scalars, S_RZ, total)
+        partials[S_RZ, block] = total
 
 
 @wp.kernel
@@ -375,9 +401,9 @@ def update_direction(jacobi: int, r: Array3, z: Array3, diag_inv: Array3, scalar
 
 @wp.kernel
 def apply_operator_dot(
-    stride: int, n: wp.vec3i, beta_x: Array3, beta_y: Array3, beta_z: Array3, p: Array3, scalars: wp.array(dtype=wp.float64), q: Array3
+    stride: int, n: wp.vec3i, beta_x: Array3, beta_y: Array3, beta_z: Array3, p: Array3, partials: wp.array2d(dtype=wp.float64), q: Array3
 ):
-    """q = A p and scalars[S_PQ] += p.q. Launched tiled."""
+    """q = A p and partials[S_PQ, block] = the block's p.q. Launched tiled."""
     block, lane = wp.tid()
     value = wp.float64(0.0)
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
@@ -387,7 +413,7 @@ def apply_operator_dot(
         value += wp.float64(p[c[0], c[1], c[2]]) * qc
     total = block_sum(value)
     if lane == 0:
-        wp.atomic_add(scalars, S_PQ, total)
+        partials[S_PQ, block] = total
 
 
 @wp.kernel
@@ -399,14 +425,14 @@ def update_solution(
     q: Array3,
     z: Array3,
     diag_inv: Array3,
-    known: wp.array(dtype=wp.float64),
     scalars: wp.array(dtype=wp.float64),
+    partials: wp.array2d(dtype=wp.float64),
     x: Array3d,
     r: Array3,
 ):
-    """alpha = r.z / p.Ap; x += alpha p; r -= alpha q; accumulates r.r, r_new.z_old (flexible CG),
-    sum r, sum x and, for Jacobi, the next r.z. ``z`` is the multigrid z (unused for Jacobi). Launched tiled.
-    ``known``: the scalars read (see KNOWN)."""
+    """alpha = r.z / p.Ap; x += alpha p; r -= alpha q; reduces r.r, r_new.z_old (flexible CG),
+    sum r, sum x and, for Jacobi, the next r.z into ``partials``. ``z`` is the multigrid z (unused
+    for Jacobi). Launched tiled."""
     block, lane = wp.tid()
     rr = wp.float64(0.0)
     rz = wp.float64(0.0)
@@ -414,8 +440,8 @@ def update_solution(
     rsum = wp.float64(0.0)
     xsum = wp.float64(0.0)
     alpha = wp.float64(0.0)
-    if known[S_PQ] > wp.float64(0.0):
-        alpha = known[S_RZ] / known[S_PQ]
+    if scalars[S_PQ] > wp.float64(0.0):
+        alpha = scalars[S_RZ] / scalars[S_PQ]
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
         c = cell_of(index, n)
         xc = x[c[0], c[1], c[2]] + alpha * wp.float64(p[c[0], c[1], c[2]])
@@ -439,11 +465,11 @@ def update_solution(
     rsum = block_sum(rsum)
     xsum = block_sum(xsum)
     if lane == 0:
-        wp.atomic_add(scalars, S_RR, rr)
-        wp.atomic_add(scalars, S_RZ_NEXT, rz)
-        wp.atomic_add(scalars, S_RZ_CROSS, rz_cross)
-        wp.atomic_add(scalars, S_SUM_R, rsum)
-        wp.atomic_add(scalars, S_SUM_X_NEXT, xsum)
+        partials[S_RR, block] = rr
+        partials[S_RZ_NEXT, block] = rz
+        partials[S_RZ_CROSS, block] = rz_cross
+        partials[S_SUM_R, block] = rsum
+        partials[S_SUM_X_NEXT, block] = xsum
 
 
 @wp.kernel
@@ -458,14 +484,14 @@ def replace_residual(
     b: Array3,
     x: Array3d,
     diag_inv: Array3,
-    known: wp.array(dtype=wp.float64),
     scalars: wp.array(dtype=wp.float64),
+    partials: wp.array2d(dtype=wp.float64),
     r: Array3,
 ):
-    """Once the recursive residual has converged: r = b - A x, accumulating |r|^2 (and r.r/diag for
-    Jacobi). Launched tiled; the test is uniform, so blocks return whole before any tile operation.
-    ``known``: the scalars read (see KNOWN)."""
-    if known[S_RR] > tolerance_sq * known[S_BB]:
+    """Once the recursive residual has converged (S_RR finished just before): r = b - A x, reducing
+    |r|^2 (and r.r/diag for Jacobi) into ``partials``. Launched tiled; the test is uniform, so
+    blocks return whole before any tile operation (and leave their partials of the last check)."""
+    if scalars[S_RR] > tolerance_sq * scalars[S_BB]:
         return
     block, lane = wp.tid()
     rr = wp.float64(0.0)
@@ -480,8 +506,8 @@ def replace_residual(
     rr = block_sum(rr)
     rz = block_sum(rz)
     if lane == 0:
-        wp.atomic_add(scalars, S_RR_TRUE, rr)
-        wp.atomic_add(scalars, S_RZ_TRUE, rz)
+        partials[S_RR_TRUE, block] = rr
+        partials[S_RZ_TRUE, block] = rz
 
 
 @wp.kernel
@@ -489,20 +515,28 @@ def iterate_scalars(
     n: wp.vec3i,
     tolerance_sq: wp.float64,
     max_iterations: int,
+    partials: wp.array2d(dtype=wp.float64),
     scalars: wp.array(dtype=wp.float64),
     counters: wp.array(dtype=wp.int32),
     keep_going: wp.array(dtype=wp.int32),
 ):
-    """One thread, end of an iteration: convergence test |r|^2 <= tol^2 |b|^2 on the device, on the
-    true residual once the recursive one passes (replace_residual); iteration count; accumulators
-    rolled over for the next iteration."""
+    """One block, end of an iteration: finishes update_solution's other sums (and replace_residual's
+    when it ran; PARTIALS); convergence test |r|^2 <= tol^2 |b|^2 on the device, on the true
+    residual once the recursive one passes (replace_residual); iteration count; r.z and the means
+    rolled over for the next iteration. Launched tiled, dim 1."""
+    _block, lane = wp.tid()
+    finish_sums(partials, wp.vec4i(S_RZ_NEXT, S_RZ_CROSS, S_SUM_R, S_SUM_X_NEXT), 4, scalars, lane)
+    limit = tolerance_sq * scalars[S_BB]
+    rr = scalars[S_RR]  # finished before replace_residual; every lane reads the same, so the branch is uniform
+    checked = rr <= limit  # replace_residual has put the true residual in r and its sums in partials
+    if checked:
+        finish_sums(partials, wp.vec4i(S_RR_TRUE, S_RZ_TRUE, 0, 0), 2, scalars, lane)
+    if lane != 0:
+        return
     it = counters[C_ITER] + 1
     counters[C_ITER] = it
     counters[C_TOTAL_ITER] = counters[C_TOTAL_ITER] + 1
-    limit = tolerance_sq * scalars[S_BB]
-    rr = scalars[S_RR]
     pq = scalars[S_PQ]
-    checked = rr <= limit  # replace_residual has put the true residual in r and S_RR_TRUE
     if checked:
         rr = scalars[S_RR_TRUE]
     converged = rr <= limit
@@ -521,16 +555,9 @@ def iterate_scalars(
         counters[C_RESTARTS] = counters[C_RESTARTS] + wp.where(converged, 0, 1)
         scalars[S_RZ] = scalars[S_RZ_TRUE]
         scalars[S_MEAN_R] = wp.float64(0.0)
-        scalars[S_SUM_R] = wp.float64(0.0)
     else:
         scalars[S_RZ] = scalars[S_RZ_NEXT]
         roll_residual_mean(n, scalars)
-    scalars[S_RR] = wp.float64(0.0)
-    scalars[S_PQ] = wp.float64(0.0)
-    scalars[S_RZ_NEXT] = wp.float64(0.0)
-    scalars[S_RZ_CROSS] = wp.float64(0.0)
-    scalars[S_RR_TRUE] = wp.float64(0.0)
-    scalars[S_RZ_TRUE] = wp.float64(0.0)
     roll_solution_sum(scalars)
     keep_going[0] = go
 

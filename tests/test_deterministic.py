@@ -2,12 +2,15 @@
 Warp's run-to-run deterministic mode, the run file says so, and on the CPU (deterministic anyway:
 Warp compiles the same atomics there) the file is bit for bit the one of a run without it."""
 
+import inspect
+
 import h5py
 import pytest
 import warp as wp
 
 from warp_tumbler import determinism
 from warp_tumbler.cli import main
+from warp_tumbler.kernels import multigrid, pressure
 from warp_tumbler.output import run_file_contents
 
 
@@ -30,6 +33,20 @@ def test_enable_sets_every_liquid_module_and_is_idempotent(restore_default_mode)
         assert options["deterministic_max_records"] == bound, name
     assert determinism.MODULE_RECORD_BOUNDS["warp_tumbler.kernels.ibm_spread"] == 64  # Peskin 4^3 shares
     assert determinism.deterministic_mode() == "run_to_run"
+
+
+def test_pressure_modules_need_no_deterministic_mode(restore_default_mode):
+    """The pressure solve sums its dots from block partials in a fixed order (kernels/pressure.py
+    PARTIALS): no atomic is left in pressure.py or multigrid.py, so they are out of the mode (not
+    recompiled by it) and deterministic without it."""
+    modules = (pressure, multigrid)
+    for module in modules:
+        assert module.__name__ not in determinism.MODULE_RECORD_BOUNDS
+        assert "wp.atomic" not in inspect.getsource(module), module.__name__
+    hashes = [wp.get_module(module.__name__).get_module_hash() for module in modules]
+    determinism.enable_deterministic()
+    assert [wp.get_module_options(module.__name__)["deterministic"] for module in modules] == [wp.DeterministicMode.NOT_GUARANTEED] * 2
+    assert [wp.get_module(module.__name__).get_module_hash() for module in modules] == hashes
 
 
 def test_deterministic_liquid_run_is_recorded_and_bit_identical_on_the_cpu(tmp_path, restore_default_mode, device):

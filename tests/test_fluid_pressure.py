@@ -12,6 +12,7 @@ import warp as wp
 
 from fluid_helpers import apply_pressure_operator, divergence, solve_pressure_reference
 from warp_tumbler.fluid import FluidGrid, FluidModel, FluidSolver, PressureOptions, PressureSolver
+from warp_tumbler.kernels import pressure as pk
 
 METHODS = ("jacobi", "multigrid")
 OIL = 919.0  # sunflower oil [kg/m^3]
@@ -207,9 +208,8 @@ def test_warm_start(method, device):
 @pytest.mark.parametrize("method", METHODS)
 def test_captured_solve_matches_eager(method, device):
     """The whole solve, convergence loop included (wp.capture_while with the test on the device),
-    is graph-captured and replays to the eager result: the same bits on the CPU (its kernels are
-    deterministic); on CUDA, float64 atomics add in any order, so the same iterations and phi to
-    1e-6 of its size (the solve's own tolerance)."""
+    is graph-captured and replays to the eager result bit for bit, on CUDA too: no float atomics
+    (the dots' block partials are summed in a fixed order, kernels/pressure.py PARTIALS)."""
     shape = (16, 16, 16)
     grid = FluidGrid(shape=shape, spacing=1e-3)
     rho = lattice_density(shape, radius=3.0, pitch=7)
@@ -227,18 +227,16 @@ def test_captured_solve_matches_eager(method, device):
     wp.capture_launch(capture.graph)
     stats = solver.stats()
     assert stats.iterations == eager_stats.iterations
-    if wp.get_device(device).is_cpu:
-        np.testing.assert_array_equal(x.numpy(), eager)
-    else:
-        np.testing.assert_allclose(x.numpy(), eager, rtol=0, atol=1e-6 * np.abs(eager).max())
+    np.testing.assert_array_equal(x.numpy(), eager)
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_repeated_solves_are_identical(method, device):
     """A stepper calls one solver every step: the device-side accumulators must be reset between
     solves, so the same problem solved three times (eagerly, then by replaying one captured graph)
-    gives the same iterations, reported residual and phi, and the reported residual is the true one
-    (regression: |b|^2 once accumulated across solves, loosening the tolerance like sqrt(solves))."""
+    gives the same iterations, reported residual and phi (bit for bit on every device: no float
+    atomics, kernels/pressure.py PARTIALS), and the reported residual is the true one (regression:
+    |b|^2 once accumulated across solves, loosening the tolerance like sqrt(solves))."""
     shape = (16, 16, 16)
     grid = FluidGrid(shape=shape, spacing=1e-3)
     rho = lattice_density(shape, radius=3.0, pitch=7)
@@ -263,8 +261,8 @@ def test_repeated_solves_are_identical(method, device):
     true = np.linalg.norm(b64 - apply_pressure_operator(results[-1][2], rho)) / np.linalg.norm(b64)
     for iterations, residual, phi in results[1:]:
         assert iterations == results[0][0]
-        assert residual == pytest.approx(results[0][1], rel=1e-3)
-        np.testing.assert_allclose(phi, results[0][2], rtol=0, atol=1e-6 * np.abs(results[0][2]).max())
+        assert residual == results[0][1]
+        np.testing.assert_array_equal(phi, results[0][2])
     assert true == pytest.approx(results[-1][1], rel=0.02)  # float32 beta vs float64 reference: ~1e-7
     assert true <= 1e-6
 
@@ -310,3 +308,117 @@ def test_fused_multigrid_layout_matches_separate(options, device):
         np.testing.assert_allclose(z_fused, z_sep, rtol=0, atol=1e-5 * np.abs(z_sep).max())
         np.testing.assert_allclose(x_fused, x_sep, rtol=0, atol=1e-6 * np.abs(x_sep).max())
         assert abs(stats_fused.iterations - stats_sep.iterations) <= 1
+
+
+# --- the dots: block partials summed in a fixed order (kernels/pressure.py PARTIALS) ------------
+
+
+@pytest.fixture
+def cpu_blocks():
+    """Several lanes per block on the CPU too (fibers), as CUDA runs the sums of the partials."""
+    enable_cpu_blocks = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = True
+    yield
+    wp.config.enable_cpu_blocks = enable_cpu_blocks
+
+
+def fold(values):
+    """Left-to-right float64 sum from 0: the order a single lane adds in."""
+    total = 0.0
+    for v in values:
+        total += float(v)
+    return total
+
+
+@pytest.mark.parametrize("lanes", [1, 32])
+def test_partials_are_block_sums_added_in_a_fixed_order(lanes, device, cpu_blocks):
+    """sum_cells writes one float64 partial per block (its cells: the grid-stride loop), and
+    sum_partials adds a row in the fixed order of PARTIALS: lane l adds blocks l, l + lanes, ...,
+    then the lanes are reduced. Checked against a float64 numpy sum (fsum) to round-off; on the CPU
+    the order itself, bit for bit (its fibers combine the lanes in lane order), including that one
+    lane adds the blocks in block order, the order the float atomics had on the CPU before. Values
+    over 6 decades, so a wrong order or a lost partial shows. Also: several slots finished by one
+    launch land in their own slots and leave the others alone."""
+    rng = np.random.default_rng(13)
+    shape = (13, 11, 7)
+    a = (rng.standard_normal(shape) * 10.0 ** rng.uniform(-3.0, 3.0, shape)).astype(np.float32)
+    blocks = 45  # > 32 lanes: some lanes add two partials
+    partials = wp.zeros((pk.SCALAR_COUNT, blocks), dtype=wp.float64, device=device)
+    scalars = wp.zeros(pk.SCALAR_COUNT, dtype=wp.float64, device=device)
+    wp.launch_tiled(pk.sum_cells, dim=[blocks], inputs=[lanes * blocks, wp.vec3i(*shape), wp.array(a, device=device), partials, pk.S_SUM_B],
+                    block_dim=lanes, device=device)
+    wp.launch_tiled(pk.sum_partials, dim=[1], inputs=[partials, wp.vec4i(pk.S_SUM_B, 0, 0, 0), 1, scalars], block_dim=lanes, device=device)
+    row = partials.numpy()[pk.S_SUM_B]
+    flat = a.astype(np.float64).ravel()
+    stride = lanes * blocks
+    magnitude = np.abs(flat).sum()
+    for block in range(blocks):
+        cells = [flat[block * lanes + lane::stride] for lane in range(lanes)]
+        assert abs(row[block] - math.fsum(np.concatenate(cells))) <= 1e-15 * magnitude
+    total = scalars.numpy()[pk.S_SUM_B]
+    assert abs(total - math.fsum(flat)) <= 1e-15 * magnitude
+    if wp.get_device(device).is_cpu:
+        assert total == fold(fold(row[lane::lanes]) for lane in range(lanes))
+
+    # four rows at once, from numpy
+    slots = (pk.S_RZ_NEXT, pk.S_RZ_CROSS, pk.S_SUM_R, pk.S_SUM_X_NEXT)
+    rows = rng.standard_normal((pk.SCALAR_COUNT, blocks)) * 10.0 ** rng.uniform(-3.0, 3.0, (pk.SCALAR_COUNT, blocks))
+    partials.assign(rows)
+    before = scalars.numpy()
+    wp.launch_tiled(pk.sum_partials, dim=[1], inputs=[partials, wp.vec4i(*slots), 3, scalars], block_dim=lanes, device=device)
+    after = scalars.numpy()
+    for slot in range(pk.SCALAR_COUNT):
+        if slot in slots[:3]:
+            assert abs(after[slot] - math.fsum(rows[slot])) <= 1e-15 * np.abs(rows[slot]).sum(), slot
+            if wp.get_device(device).is_cpu:
+                assert after[slot] == fold(fold(rows[slot, lane::lanes]) for lane in range(lanes))
+        else:
+            assert after[slot] == before[slot], slot
+
+
+# Iterations and relative residuals of the 16^3 lattice problem below before the partials
+# (float64 atomics of the block sums; measured on the CPU, where the atomics ran in block order,
+# so the partials summed in block order give the same bits there): cold, then warm-started from
+# the last solution for b (1 + 0.01 k) + c_k noise.
+PINNED_SOLVES = {
+    "jacobi": [(91, 9.81170281079706e-07), (13, 9.769427847203237e-07), (57, 9.918113399725104e-07)],
+    "multigrid": [(8, 3.7401551210029996e-07), (2, 2.3670819850746753e-07), (5, 8.268420110215179e-07)],
+}
+
+
+@pytest.mark.parametrize("method, layout", [("jacobi", "separate"), ("multigrid", "separate"), ("multigrid", "fused")])
+def test_solves_match_the_atomic_version(method, layout, device, cpu_blocks):
+    """The change from atomics to partials changes no solve: the same iterations and residual as
+    before (PINNED_SOLVES) on the CPU to round-off (bits, in fact), and, with 7 blocks of 32 lanes
+    (the CUDA shape of the sums: lane-strided partials, then a tile reduction) the same iterations
+    and residuals to 1e-4 of themselves: another order of the float64 sums moves alpha and beta by
+    ~1e-16, which flips float32 roundings of r, and |r| is 1e-6 of |b| (measured: 1.4e-6). On CUDA:
+    iterations +-1 and the tolerance (its float32 kernels round differently)."""
+    shape = (16, 16, 16)
+    grid = FluidGrid(shape=shape, spacing=1e-3)
+    rho = lattice_density(shape, radius=3.0, pitch=7).astype(np.float32)
+    b = np.random.default_rng(5).standard_normal(shape)
+    noise = np.random.default_rng(7).standard_normal(shape)
+    options = PressureOptions(method=method, warm_start=True, multigrid_layout=layout)
+    cpu = wp.get_device(device).is_cpu
+    results = {}
+    for shape_name, reduction_shape in (("default", None), ("lanes", (7, 32))):
+        solver = PressureSolver(grid, options=options, device=device, reduction_shape=reduction_shape)
+        solver.set_density(wp.array(rho, device=device))
+        x = wp.zeros(shape, dtype=wp.float64, device=device)
+        results[shape_name] = []
+        for k, scale in enumerate((0.0, 1e-5, 1e-2)):
+            solver.rhs.assign((b * (1.0 + 0.01 * k) + scale * noise).astype(np.float32))
+            solver.solve(solution_in=x, solution_out=x)
+            stats = solver.stats()
+            assert stats.unconverged_solves == 0 and stats.relative_residual <= 1e-6
+            results[shape_name].append((stats.iterations, stats.relative_residual))
+    for (iterations, residual), (pinned_iterations, pinned_residual), (lane_iterations, lane_residual) in zip(
+        results["default"], PINNED_SOLVES[method], results["lanes"]
+    ):
+        if cpu:
+            assert iterations == pinned_iterations and lane_iterations == pinned_iterations
+            assert residual == pytest.approx(pinned_residual, rel=1e-12)
+            assert lane_residual == pytest.approx(pinned_residual, rel=1e-4)
+        else:
+            assert abs(iterations - pinned_iterations) <= 1 and abs(lane_iterations - pinned_iterations) <= 1

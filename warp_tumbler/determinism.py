@@ -1,11 +1,13 @@
 """Opt-in run-to-run deterministic liquid step on CUDA (docs/notes/deterministic_liquid.md).
 
 On CUDA several liquid kernels sum floats with wp.atomic_add in whatever order threads arrive
-(pressure-solver dots, solid fraction, volume force, marker spreading, per-sphere moments and
-reactions), so two runs of one scene differ by rounding. Warp's DeterministicMode.RUN_TO_RUN turns
-each such atomic into a record that is sorted by (destination, thread) and reduced in that order
-after the kernel: bit-identical repeats on one GPU architecture, at the cost of the record buffers
-and a sort per launch (captured graphs included).
+(solid fraction, volume force, marker spreading, per-sphere moments and reactions), so two runs of
+one scene differ by rounding. Warp's DeterministicMode.RUN_TO_RUN turns each such atomic into a
+record that is sorted by (destination, thread) and reduced in that order after the kernel:
+bit-identical repeats on one GPU architecture, at the cost of the record buffers and a sort per
+launch (captured graphs included). The pressure solver's dots no longer need it: their blocks write
+partials that are summed in a fixed order (kernels/pressure.py PARTIALS), so kernels/pressure.py
+and kernels/multigrid.py are deterministic as they are and stay out of the mode.
 
 On the CPU Warp compiles the same atomics unchanged (its deterministic code is all under
 ``#ifdef __CUDA_ARCH__``; CPU kernels run their threads in order), so a CPU run is bit-identical
@@ -14,10 +16,13 @@ with or without the mode. The module hash still changes, so the CPU compiles a s
 
 import warp as wp
 
-from warp_tumbler.kernels import coupling, ibm, multigrid, pressure
+from warp_tumbler.kernels import coupling, ibm
 
 # The Warp modules whose float sums go through atomic_add, each with its per-thread record bound
 # (0: Warp's own, see below). Left out on purpose:
+# - kernels/pressure.py and kernels/multigrid.py: no float atomics (block partials summed in block
+#   order, pressure.py PARTIALS), so run-to-run deterministic as they are; the mode would only
+#   change their hashes (a recompile) and give nothing.
 # - kernels/grid.py: its only atomics are the max/min of stability_extrema, order-independent.
 # - kernels/dem.py: its forces are gathers over sorted neighbour lists (already bit for bit); its
 #   atomics are integer (bin_spheres' slot counter, the contact count). Deterministic mode would
@@ -41,8 +46,6 @@ MODULE_RECORD_BOUNDS = {
     ibm.__name__: 0,
     ibm.SPREAD_MODULE: SPREAD_MAX_RECORDS,
     coupling.__name__: 0,
-    pressure.__name__: 0,
-    multigrid.__name__: 0,
 }
 
 MODES = {
@@ -56,8 +59,7 @@ def enable_deterministic(mode: str = "run_to_run") -> None:
     """Compile the liquid kernel modules in Warp's deterministic mode ``mode`` (a key of MODES;
     "off" goes back to Warp's default).
 
-    Call before the first launch and before a simulation is built: the pressure solver picks its
-    KNOWN layout (kernels/pressure.py) when it is made, and a graph captured earlier keeps the
+    Call before the first launch and before a simulation is built: a graph captured earlier keeps the
     kernels it captured. (The option is part of each module's hash, so a module already loaded is
     recompiled on its next launch.) Calling it again with the same mode changes nothing."""
     det = MODES[mode]
@@ -69,7 +71,7 @@ def enable_deterministic(mode: str = "run_to_run") -> None:
 
 
 def deterministic_mode() -> str:
-    """The mode the liquid kernels compile in now ("off", "run_to_run", ...), read from the pressure
+    """The mode the liquid kernels compile in now ("off", "run_to_run", ...), read from the ibm
     module (wp.config.deterministic set before the modules were made shows here too)."""
-    det = wp.get_module_options(pressure)["deterministic"]
+    det = wp.get_module_options(ibm)["deterministic"]
     return next(name for name, value in MODES.items() if value == det)

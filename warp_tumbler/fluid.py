@@ -25,7 +25,6 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from warp_tumbler.determinism import deterministic_mode
 from warp_tumbler.kernels import grid as gk
 from warp_tumbler.kernels import multigrid as mgk
 from warp_tumbler.kernels import pressure as pk
@@ -314,7 +313,10 @@ class PressureSolver:
     Everything stays on the device; ``stats()`` reads the counters back.
     """
 
-    def __init__(self, grid: FluidGrid, *, options: PressureOptions = PressureOptions(), device=None):
+    def __init__(self, grid: FluidGrid, *, options: PressureOptions = PressureOptions(), device=None, reduction_shape: tuple[int, int] | None = None):
+        """``reduction_shape``: (blocks, threads per block) of the reducing kernels; None for the
+        device's (that of _launch_tiled). For tests: several lanes on the CPU (with
+        wp.config.enable_cpu_blocks) run the lane-strided sums of the partials that CUDA runs."""
         self.grid = grid
         self.options = options
         self.device = wp.get_device(device)
@@ -336,9 +338,18 @@ class PressureSolver:
         else:
             self._z = None
         self._scalars = wp.zeros(pk.SCALAR_COUNT, dtype=wp.float64, device=self.device)
-        # the scalars read by the kernels that also accumulate (pressure.py, KNOWN): a copy in
-        # Warp's deterministic mode, which refuses a read of an accumulated array; else the same
-        self._known = wp.zeros_like(self._scalars) if deterministic_mode() != "off" else self._scalars
+        # The reducing kernels' launch shape (that of _launch_tiled): each block writes one float64
+        # partial per sum into a row of _partials, summed in block order (pressure.py, PARTIALS), so
+        # the solver sizes the rows and launches them itself.
+        count = grid.cell_count
+        if reduction_shape is not None:
+            self._blocks, self._block_dim = reduction_shape
+        elif self.device.is_cuda:
+            self._block_dim = _CUDA_BLOCK
+            self._blocks = min((count + _CUDA_BLOCK - 1) // _CUDA_BLOCK, _BLOCKS_PER_SM * self.device.sm_count)
+        else:
+            self._block_dim, self._blocks = 1, min(count, _CPU_BLOCKS)
+        self._partials = wp.zeros((pk.SCALAR_COUNT, self._blocks), dtype=wp.float64, device=self.device)
         self._counters = wp.zeros(pk.COUNTER_COUNT, dtype=wp.int32, device=self.device)
         self._keep_going = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._n = wp.vec3i(*n)
@@ -423,7 +434,7 @@ class PressureSolver:
                 if sweep > 0:
                     self._smooth(fine, 1, from_zero=False)
                 if index == 0 and sweep == sweeps - 1:
-                    _launch_tiled(mgk.smooth_red_black_dot, self.grid.cell_count, [self._n, 0, *fine.beta, fine.b, fine.x, self._scalars], dev)
+                    self._reduce(mgk.smooth_red_black_dot, [self._n, 0, *fine.beta, fine.b, fine.x, self._partials])
                 else:
                     self._smooth(fine, 0, from_zero=False)
 
@@ -459,52 +470,53 @@ class PressureSolver:
 
     # -- solve --
 
-    def _read_scalars(self) -> wp.array:
-        """The ``known`` argument of pressure.py's reading-and-accumulating kernels, copied from the
-        scalars just before the launch when it is a separate array (deterministic mode)."""
-        if self._known is not self._scalars:
-            wp.launch(pk.copy_scalars, dim=pk.SCALAR_COUNT, inputs=[self._scalars, self._known], device=self.device)
-        return self._known
+    def _reduce(self, kernel, inputs: list) -> None:
+        """Launch a reducing kernel (its block partials into _partials): _blocks blocks of _block_dim
+        threads, each looping over the cells with a grid stride (the kernel's first argument)."""
+        wp.launch_tiled(kernel, dim=[self._blocks], inputs=[self._block_dim * self._blocks, *inputs], block_dim=self._block_dim, device=self.device)
+
+    def _one_block(self, kernel, inputs: list) -> None:
+        """Launch a kernel that sums partials (pressure.py, PARTIALS) as one block of _block_dim lanes."""
+        wp.launch_tiled(kernel, dim=[1], inputs=inputs, block_dim=self._block_dim, device=self.device)
+
+    def _finish(self, *slots: int) -> None:
+        """scalars[slot] = the sum of its partials, for up to pk.PARTIAL_SLOTS slots: the one node that
+        makes a sum a full-grid kernel reads next finished."""
+        padded = list(slots) + [0] * (pk.PARTIAL_SLOTS - len(slots))
+        self._one_block(pk.sum_partials, [self._partials, wp.vec4i(*padded), len(slots), self._scalars])
 
     def _iteration(self) -> None:
-        n, dev = self._n, self.device
-        count = self.grid.cell_count
+        n = self._n
         jacobi = int(self._jacobi)
         if not self._jacobi:
             self._vcycle()
             if not self._fused_dot:
-                _launch_tiled(pk.dot_rz, count, [n, self._r, self._z, self._scalars], dev)
-        wp.launch(pk.update_direction, dim=self.grid.shape, inputs=[jacobi, self._r, self._z, self._diag_inv, self._scalars, self._p], device=dev)
-        _launch_tiled(pk.apply_operator_dot, count, [n, *self.beta, self._p, self._scalars, self._q], dev)
-        _launch_tiled(
-            pk.update_solution, count, [n, jacobi, self._p, self._q, self._z, self._diag_inv, self._read_scalars(), self._scalars, self._solution, self._r], dev
-        )
-        _launch_tiled(
+                self._reduce(pk.dot_rz, [n, self._r, self._z, self._partials])
+            self._finish(pk.S_RZ)  # read by update_direction and update_solution (Jacobi's r.z: iterate_scalars)
+        wp.launch(pk.update_direction, dim=self.grid.shape, inputs=[jacobi, self._r, self._z, self._diag_inv, self._scalars, self._p], device=self.device)
+        self._reduce(pk.apply_operator_dot, [n, *self.beta, self._p, self._partials, self._q])
+        self._finish(pk.S_PQ)  # read by update_solution
+        self._reduce(pk.update_solution, [n, jacobi, self._p, self._q, self._z, self._diag_inv, self._scalars, self._partials, self._solution, self._r])
+        self._finish(pk.S_RR)  # read by replace_residual; iterate_scalars finishes the other sums
+        self._reduce(
             pk.replace_residual,
-            count,
-            [n, jacobi, self._tolerance_sq, *self.beta, self.rhs, self._solution, self._diag_inv, self._read_scalars(), self._scalars, self._r],
-            dev,
+            [n, jacobi, self._tolerance_sq, *self.beta, self.rhs, self._solution, self._diag_inv, self._scalars, self._partials, self._r],
         )
-        wp.launch(
-            pk.iterate_scalars, dim=1, inputs=[n, self._tolerance_sq, self.options.max_iterations, self._scalars, self._counters, self._keep_going], device=dev
-        )
+        self._one_block(pk.iterate_scalars, [n, self._tolerance_sq, self.options.max_iterations, self._partials, self._scalars, self._counters, self._keep_going])
 
     def solve(self, *, solution_in: wp.array, solution_out: wp.array, pressure_in: wp.array | None = None, pressure_out: wp.array | None = None) -> None:
         """Solve A phi = rhs for phi [Pa] into ``solution_out`` (float64, mean zero), starting from
         ``solution_in`` (float64) if warm-starting (it may be the same array). If ``pressure_in`` and
         ``pressure_out`` are given (may alias), also p_out = p_in + phi. Launches only: no host sync."""
         n, dev = self._n, self.device
-        count = self.grid.cell_count
         warm = int(self.options.warm_start)
         jacobi = int(self._jacobi)
-        _launch_tiled(pk.sum_cells, count, [n, self.rhs, self._scalars, pk.S_SUM_B], dev)
-        _launch_tiled(pk.begin_solve, count, [n, warm, *self.beta, solution_in, self.rhs, self._q, self._read_scalars(), self._scalars], dev)
-        _launch_tiled(
-            pk.start_solve, count, [n, warm, jacobi, solution_in, self.rhs, self._q, self._diag_inv, self._read_scalars(), self._scalars, solution_out, self._r], dev
-        )
-        wp.launch(
-            pk.init_scalars, dim=1, inputs=[n, self._tolerance_sq, self.options.max_iterations, self._scalars, self._counters, self._keep_going], device=dev
-        )
+        self._reduce(pk.sum_cells, [n, self.rhs, self._partials, pk.S_SUM_B])
+        self._finish(pk.S_SUM_B)  # read by begin_solve
+        self._reduce(pk.begin_solve, [n, warm, *self.beta, solution_in, self.rhs, self._q, self._scalars, self._partials])
+        self._finish(pk.S_BB_NEXT, pk.S_XB, pk.S_XAX)  # read by start_solve (|b|^2: init_scalars)
+        self._reduce(pk.start_solve, [n, warm, jacobi, solution_in, self.rhs, self._q, self._diag_inv, self._scalars, self._partials, solution_out, self._r])
+        self._one_block(pk.init_scalars, [n, self._tolerance_sq, self.options.max_iterations, self._partials, self._scalars, self._counters, self._keep_going])
         self._solution = solution_out
         wp.capture_while(self._keep_going, self._iteration)
         has_pressure = int(pressure_in is not None and pressure_out is not None)
