@@ -199,8 +199,10 @@ def multigrid_layout_cost(grid: FluidGrid, options: PressureOptions | None = Non
     sweeps = options.smoothing_sweeps
     sweep_bytes = 24  # a half sweep: x read and written, b, 3 beta
     if options.multigrid_layout == "separate":
-        # CG: dot_rz 8, update_direction (z, p -> p) 12, apply (p, 3 beta -> q) 20, update_solution 40
-        cg_bytes, cg_nodes = 80, 6
+        # CG: dot_rz 8, update_direction (z, p -> p) 12, apply (p, 3 beta -> q) 20, update_solution 40;
+        # nodes: those four, replace_residual, iterate_scalars and the three one-block sums of the
+        # partials that a kernel reads next (r.z, p.Ap, r.r: kernels/pressure.py, PARTIALS)
+        cg_bytes, cg_nodes = 80, 9
         # 2S + 2S half sweeps (the first from zero: no x read), residual (x, b, 3 beta -> r) 24,
         # restriction (r) 4, prolongation (x r/w) 8
         level_bytes = 4 * sweeps * sweep_bytes - 4 + 24 + 4 + 8
@@ -208,7 +210,7 @@ def multigrid_layout_cost(grid: FluidGrid, options: PressureOptions | None = Non
         outside = len(shapes) - 1  # levels with their own kernels; then the one-thread coarsest solve
     else:
         # CG without dot_rz (r.z comes with the finest level's last red sweep)
-        cg_bytes, cg_nodes = (72, 5) if solver._fused_dot else (80, 6)
+        cg_bytes, cg_nodes = (72, 8) if solver._fused_dot else (80, 9)
         # from-zero pair (b, 3 beta -> x) 20, 2(S-1) + 2(S-1) half sweeps, residual 24, restriction 4,
         # prolonged black (x, b, 3 beta, x_coarse / 8 -> x) 25, red 24 (with r.z on the finest: no extra bytes)
         level_bytes = 20 + 4 * (sweeps - 1) * sweep_bytes + 24 + 4 + 25 + sweep_bytes
@@ -236,7 +238,7 @@ def floor_estimate(grid: FluidGrid) -> dict:
     return dict(
         cells=cells,
         jacobi_bytes_per_iteration=jacobi_bytes,
-        jacobi_floor_us=1e6 * max(jacobi_bytes / BANDWIDTH, 5 * GRAPH_NODE_S),
+        jacobi_floor_us=1e6 * max(jacobi_bytes / BANDWIDTH, 7 * GRAPH_NODE_S),
         multigrid={layout: multigrid_layout_cost(grid, PressureOptions(multigrid_layout=layout)) for layout in ("separate", "fused")},
     )
 

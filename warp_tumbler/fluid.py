@@ -295,14 +295,19 @@ class _Level:
     r: wp.array | None  # residual scratch (not on the coarsest level)
 
 
-def _launch_tiled(kernel, cell_count: int, inputs: list, device) -> None:
-    """Launch a reducing kernel over ``cell_count`` cells: at most _BLOCKS_PER_SM blocks per SM (CUDA)
-    or _CPU_BLOCKS one-thread blocks, each looping over cells with a grid stride (the kernel's
-    first argument) and reducing once."""
+def reduction_launch_shape(cell_count: int, device) -> tuple[int, int]:
+    """(blocks, threads per block) of a reducing kernel over ``cell_count`` cells: at most
+    _BLOCKS_PER_SM blocks of _CUDA_BLOCK threads per SM (CUDA) or _CPU_BLOCKS one-thread blocks,
+    each looping over cells with a grid stride and reducing once."""
     if device.is_cuda:
-        block, blocks = _CUDA_BLOCK, min((cell_count + _CUDA_BLOCK - 1) // _CUDA_BLOCK, _BLOCKS_PER_SM * device.sm_count)
-    else:
-        block, blocks = 1, min(cell_count, _CPU_BLOCKS)
+        return min((cell_count + _CUDA_BLOCK - 1) // _CUDA_BLOCK, _BLOCKS_PER_SM * device.sm_count), _CUDA_BLOCK
+    return min(cell_count, _CPU_BLOCKS), 1
+
+
+def _launch_tiled(kernel, cell_count: int, inputs: list, device) -> None:
+    """Launch a reducing kernel over ``cell_count`` cells in reduction_launch_shape (the grid stride
+    is the kernel's first argument)."""
+    blocks, block = reduction_launch_shape(cell_count, device)
     wp.launch_tiled(kernel, dim=[blocks], inputs=[block * blocks, *inputs], block_dim=block, device=device)
 
 
@@ -315,7 +320,7 @@ class PressureSolver:
 
     def __init__(self, grid: FluidGrid, *, options: PressureOptions = PressureOptions(), device=None, reduction_shape: tuple[int, int] | None = None):
         """``reduction_shape``: (blocks, threads per block) of the reducing kernels; None for the
-        device's (that of _launch_tiled). For tests: several lanes on the CPU (with
+        device's (reduction_launch_shape). For tests: several lanes on the CPU (with
         wp.config.enable_cpu_blocks) run the lane-strided sums of the partials that CUDA runs."""
         self.grid = grid
         self.options = options
@@ -338,17 +343,10 @@ class PressureSolver:
         else:
             self._z = None
         self._scalars = wp.zeros(pk.SCALAR_COUNT, dtype=wp.float64, device=self.device)
-        # The reducing kernels' launch shape (that of _launch_tiled): each block writes one float64
+        # The reducing kernels' launch shape (reduction_launch_shape): each block writes one float64
         # partial per sum into a row of _partials, summed in block order (pressure.py, PARTIALS), so
         # the solver sizes the rows and launches them itself.
-        count = grid.cell_count
-        if reduction_shape is not None:
-            self._blocks, self._block_dim = reduction_shape
-        elif self.device.is_cuda:
-            self._block_dim = _CUDA_BLOCK
-            self._blocks = min((count + _CUDA_BLOCK - 1) // _CUDA_BLOCK, _BLOCKS_PER_SM * self.device.sm_count)
-        else:
-            self._block_dim, self._blocks = 1, min(count, _CPU_BLOCKS)
+        self._blocks, self._block_dim = reduction_shape or reduction_launch_shape(grid.cell_count, self.device)
         self._partials = wp.zeros((pk.SCALAR_COUNT, self._blocks), dtype=wp.float64, device=self.device)
         self._counters = wp.zeros(pk.COUNTER_COUNT, dtype=wp.int32, device=self.device)
         self._keep_going = wp.zeros(1, dtype=wp.int32, device=self.device)
