@@ -4,12 +4,15 @@ tolerance sweep (solve time against the error it leaves).
     python benchmarks/bench_pressure.py solves --device cuda:0 --out results.jsonl
     python benchmarks/bench_pressure.py sweep  --device cuda:0 --out results.jsonl
     python benchmarks/bench_pressure.py profile --device cuda:0   (GPU time per kernel of one solve)
-    python benchmarks/bench_pressure.py floor                     (prints the floor, no device)
+    python benchmarks/bench_pressure.py floor                     (the floor per layout, nodes counted on the CPU)
 
-MG-PCG runs in both multigrid launch layouts (PressureOptions.multigrid_layout, kernels/multigrid.py):
-"separate" (one kernel per sweep, residual, restriction, prolongation) and "fused" (the default);
-``--layout fused`` or ``separate`` runs one. Each MG line carries the layout's graph nodes and bytes
-per iteration and its floor (floor_estimate) beside the measured time per iteration.
+MG-PCG runs in the multigrid launch layouts (PressureOptions.multigrid_layout, kernels/multigrid.py):
+"separate" (one kernel per sweep, residual, restriction, prolongation; the default), "shared" (the
+separate kernels above the coarse end, the coarse end as one block in shared memory) and "fused";
+``--layout separate`` runs separate and shared (V(1,1), V(2,2)), ``--layout fused`` the fused
+variants, ``--layout shared`` the shared ones with other block sizes. Each MG line carries the
+layout's graph nodes and bytes per iteration and its floor (multigrid_layout_cost) beside the
+measured time per iteration; ``floor`` prints them per layout with the nodes counted on the CPU.
 
 The problem: the seed drum's bounding box at d/h ~ 10 (FluidGrid.for_drum, 152 x 152 x 37 cells),
 oil (919 kg/m^3) with the 338 glass spheres (2490 kg/m^3, d = 12.5 mm) packed in the lower half,
@@ -30,6 +33,7 @@ Prints one JSON line per case ('RESULT {...}'); --out appends them to a JSON-lin
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -40,6 +44,7 @@ import warp as wp
 from bench_common import emit  # noqa: E402  (a sibling script module)
 
 from warp_tumbler.fluid import FluidGrid, FluidModel, FluidSolver, PressureOptions, PressureSolver
+from warp_tumbler.kernels import multigrid as mgk
 
 DRUM_DIAMETER = 0.1794  # [m]
 DRUM_WIDTH = 0.0456  # [m]
@@ -191,14 +196,25 @@ def multigrid_layout_cost(grid: FluidGrid, options: PressureOptions | None = Non
     """Graph nodes and bytes per MG-PCG iteration of one multigrid layout, counted from the kernels'
     reads and writes (float32 = 4 B, phi = 8 B; stencil neighbours and coarse values from cache),
     and the floor: nodes x GRAPH_NODE_S + bytes / bandwidth, at the copy kernel's 2.1 TB/s and at
-    the H100's nominal 3.35 TB/s. S = smoothing sweeps; levels below the block are counted once."""
+    the H100's nominal 3.35 TB/s. S = smoothing sweeps. Fused: levels below the block are counted
+    once. Shared: the block moves only its loaded part (coefficients and the top level's b) and the
+    top level's x through global memory; its barrier-separated phases (``block_phases``, each a few
+    shared-memory accesses per cell) are not in the floor. The node counts are checked against the
+    launches of capped solves on the CPU by counted_graph_nodes_per_iteration (``floor``)."""
     options = options or PressureOptions()
     solver = PressureSolver(grid, options=options, device="cpu")
     shapes = solver.level_shapes
     cells = [s[0] * s[1] * s[2] for s in shapes]
     sweeps = options.smoothing_sweeps
     sweep_bytes = 24  # a half sweep: x read and written, b, 3 beta
-    if options.multigrid_layout == "separate":
+    layout = options.multigrid_layout
+    block_levels = len(shapes) - solver._own_kernel_levels if layout in ("fused", "shared") and solver._block_kernel is not None else 0
+    # phases of the block (kernels/multigrid.py block_vcycle): per level above its coarsest the
+    # from-zero pair, 2(S-1) half sweeps, residual, restriction, prolonged black, red, 2(S-1) half
+    # sweeps; on the coarsest two mean removals and 1 + 2 x coarsest_sweeps half sweeps; shared: the load
+    block_phases = (4 * sweeps + 1) * (block_levels - 1) + 3 + 2 * options.coarsest_sweeps + int(layout == "shared") if block_levels else 0
+    block_bytes = 0
+    if layout in ("separate", "shared"):
         # CG: dot_rz 8, update_direction (z, p -> p) 12, apply (p, 3 beta -> q) 20, update_solution 40;
         # nodes: those four, replace_residual, iterate_scalars and the three one-block sums of the
         # partials that a kernel reads next (r.z, p.Ap, r.r: kernels/pressure.py, PARTIALS)
@@ -207,7 +223,12 @@ def multigrid_layout_cost(grid: FluidGrid, options: PressureOptions | None = Non
         # restriction (r) 4, prolongation (x r/w) 8
         level_bytes = 4 * sweeps * sweep_bytes - 4 + 24 + 4 + 8
         level_nodes = 4 * sweeps + 3
-        outside = len(shapes) - 1  # levels with their own kernels; then the one-thread coarsest solve
+        outside = solver._own_kernel_levels  # levels with their own kernels; then the block or the one-thread coarsest solve
+        if layout == "shared" and block_levels:
+            block_bytes = solver.block_loaded_bytes + 4 * cells[outside]  # load; the top level's x back
+            mg_bytes = cg_bytes * cells[0] + level_bytes * sum(cells[:outside]) + block_bytes
+        else:
+            mg_bytes = cg_bytes * cells[0] + level_bytes * sum(cells[: len(shapes) - 1])
     else:
         # CG without dot_rz (r.z comes with the finest level's last red sweep)
         cg_bytes, cg_nodes = (72, 8) if solver._fused_dot else (80, 9)
@@ -215,18 +236,56 @@ def multigrid_layout_cost(grid: FluidGrid, options: PressureOptions | None = Non
         # prolonged black (x, b, 3 beta, x_coarse / 8 -> x) 25, red 24 (with r.z on the finest: no extra bytes)
         level_bytes = 20 + 4 * (sweeps - 1) * sweep_bytes + 24 + 4 + 25 + sweep_bytes
         level_nodes = 4 * sweeps + 1
-        outside = solver._block_start  # then one node for the block
-    mg_bytes = cg_bytes * cells[0] + level_bytes * sum(cells[: len(shapes) - 1])
+        outside = solver._own_kernel_levels  # then one node for the block
+        mg_bytes = cg_bytes * cells[0] + level_bytes * sum(cells[: len(shapes) - 1])
     nodes = cg_nodes + level_nodes * outside + 1
     return dict(
-        layout=options.multigrid_layout,
+        layout=layout,
+        smoothing_sweeps=sweeps,
         level_shapes=[list(s) for s in shapes],
-        levels_in_block=len(shapes) - outside if options.multigrid_layout == "fused" else 0,
+        levels_in_block=block_levels,
+        block_phases=block_phases,
+        block_lanes_cuda=(options.coarse_block_lanes or (mgk.SHARED_BLOCK_LANES if layout == "shared" else mgk.COARSE_BLOCK_MAX_LANES)) if block_levels else 0,
+        block_shared_bytes=solver.block_shared_bytes,
+        block_global_bytes=block_bytes,
         mg_graph_nodes_per_iteration=nodes,
         mg_bytes_per_iteration=mg_bytes,
         mg_floor_us=1e6 * (mg_bytes / BANDWIDTH + nodes * GRAPH_NODE_S),
         mg_floor_us_peak_bw=1e6 * (mg_bytes / PEAK_BANDWIDTH + nodes * GRAPH_NODE_S),
     )
+
+
+def counted_graph_nodes_per_iteration(grid: FluidGrid, options: PressureOptions) -> int:
+    """Launches per CG iteration of a multigrid layout, counted on the CPU: wp.launch and
+    wp.launch_tiled patched to count, two solves capped at 3 and 4 iterations (a tolerance they
+    cannot reach); the difference is one iteration, the set-up and the end of the solve cancel.
+    Each launch is one node of the captured graph."""
+    opts = dataclasses.replace(options, tolerance=1e-12, warm_start=False)
+    rng = np.random.default_rng(0)
+    b = rng.standard_normal(grid.shape).astype(np.float32)
+    counts = []
+    for cap in (3, 4):
+        solver = PressureSolver(grid, options=dataclasses.replace(opts, max_iterations=cap), device="cpu")
+        solver.set_density(wp.full(grid.shape, OIL_DENSITY, dtype=wp.float32, device="cpu"))
+        solver.rhs.assign(b)
+        x = wp.zeros(grid.shape, dtype=wp.float64, device="cpu")
+        launch, launch_tiled = wp.launch, wp.launch_tiled
+        count = [0]
+
+        def counting(original, count=count):
+            def counted(*args, **kwargs):
+                count[0] += 1
+                return original(*args, **kwargs)
+            return counted
+
+        wp.launch, wp.launch_tiled = counting(launch), counting(launch_tiled)
+        try:
+            solver.solve(solution_in=x, solution_out=x)
+        finally:
+            wp.launch, wp.launch_tiled = launch, launch_tiled
+        assert solver.stats().iterations == cap, solver.stats()
+        counts.append(count[0])
+    return counts[1] - counts[0]
 
 
 def floor_estimate(grid: FluidGrid) -> dict:
@@ -239,28 +298,58 @@ def floor_estimate(grid: FluidGrid) -> dict:
         cells=cells,
         jacobi_bytes_per_iteration=jacobi_bytes,
         jacobi_floor_us=1e6 * max(jacobi_bytes / BANDWIDTH, 7 * GRAPH_NODE_S),
-        multigrid={layout: multigrid_layout_cost(grid, PressureOptions(multigrid_layout=layout)) for layout in ("separate", "fused")},
+        multigrid={layout: multigrid_layout_cost(grid, PressureOptions(multigrid_layout=layout)) for layout in FLOOR_LAYOUTS},
+        multigrid_v22={layout: multigrid_layout_cost(grid, PressureOptions(multigrid_layout=layout, smoothing_sweeps=2)) for layout in FLOOR_LAYOUTS},
     )
 
 
+FLOOR_LAYOUTS = ("separate", "shared", "fused")
+"""The layouts floor_estimate counts, V(1,1) under "multigrid" and V(2,2) under "multigrid_v22"."""
+
+
+def bench_floor(args):
+    """floor_estimate, and each layout's graph nodes per iteration checked against the launches
+    counted on the CPU (counted_graph_nodes_per_iteration; the seed grid takes ~1 min on one core:
+    --cells-across-width 6 checks the same formula on a 30 x 30 x 6 grid)."""
+    grid = seed_grid(args.cells_across_width)
+    floor = floor_estimate(grid)
+    for key, sweeps in (("multigrid", 1), ("multigrid_v22", 2)):
+        for layout, cost in floor[key].items():
+            counted = counted_graph_nodes_per_iteration(grid, PressureOptions(multigrid_layout=layout, smoothing_sweeps=sweeps))
+            cost["mg_graph_nodes_counted_cpu"] = counted
+            if counted != cost["mg_graph_nodes_per_iteration"]:
+                raise AssertionError(f"{layout} V({sweeps},{sweeps}): {cost['mg_graph_nodes_per_iteration']} nodes per iteration modelled, "
+                                     f"{counted} launches counted")
+    print(json.dumps(floor, indent=1))
+    emit(dict(bench="pressure_floor", grid=list(grid.shape), **floor), args.out)
+
+
 def multigrid_variants(layout: str) -> list[dict]:
-    """MG-PCG option sets timed by ``solves``: V(1,1) in each layout asked for, then fused variants
-    (V(2,2); the block from the 38 x 38 x 10 level; a 256-thread block), and the separate layout's V(2,2)."""
+    """MG-PCG option sets timed by ``solves`` (``profile`` takes the first two): for "separate" the
+    separate layout's V(1,1), the shared layout's V(1,1) and V(2,2), the separate V(2,2); for "fused"
+    the fused variants (V(1,1), V(2,2), the block from the 38 x 38 x 10 level, a 256-thread block,
+    no block); for "shared" the shared V(1,1) and V(2,2) and its V(2,2) with 256 and 512 threads in
+    the block (the default is 384: kernels/multigrid.py SHARED_BLOCK_LANES); "both": all but the
+    shared block sizes."""
     variants = []
     if layout in ("both", "separate"):
-        variants.append(dict(multigrid_layout="separate"))
+        variants += [dict(multigrid_layout="separate"), dict(multigrid_layout="shared"), dict(multigrid_layout="shared", smoothing_sweeps=2)]
     if layout in ("both", "fused"):
         variants += [dict(multigrid_layout="fused"), dict(multigrid_layout="fused", smoothing_sweeps=2),
                      dict(multigrid_layout="fused", coarse_block_cells=16384), dict(multigrid_layout="fused", coarse_block_lanes=256),
                      dict(multigrid_layout="fused", coarse_block_cells=0)]
     if layout in ("both", "separate"):
         variants.append(dict(multigrid_layout="separate", smoothing_sweeps=2))
+    if layout == "shared":
+        variants += [dict(multigrid_layout="shared"), dict(multigrid_layout="shared", smoothing_sweeps=2),
+                     dict(multigrid_layout="shared", smoothing_sweeps=2, coarse_block_lanes=256),
+                     dict(multigrid_layout="shared", smoothing_sweeps=2, coarse_block_lanes=512)]
     return variants
 
 
 def layout_label(options: dict) -> str:
     extra = ", ".join(f"{k}={v}" for k, v in options.items() if k != "multigrid_layout")
-    return options.get("multigrid_layout", "fused") + (f" ({extra})" if extra else "")
+    return options.get("multigrid_layout", "separate") + (f" ({extra})" if extra else "")
 
 
 def bench_solves(args):
@@ -373,7 +462,7 @@ def main(argv=None):
     parser.add_argument("--problem", default="running", choices=("first step", "running"))
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--out", default=None)
-    parser.add_argument("--layout", default="both", choices=("both", "fused", "separate"), help="multigrid launch layout(s) to time")
+    parser.add_argument("--layout", default="both", choices=("both", "fused", "separate", "shared"), help="multigrid launch layout(s) to time (multigrid_variants)")
     parser.add_argument("--no-jacobi", action="store_true", help="skip Jacobi-PCG (solves, profile)")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_ERROR  # no banner or per-module compile lines
@@ -381,8 +470,7 @@ def main(argv=None):
     if args.device is None:
         args.device = "cuda:0" if wp.is_cuda_available() else "cpu"
     if args.what == "floor":
-        grid = seed_grid(args.cells_across_width)
-        print(json.dumps(floor_estimate(grid), indent=1))
+        bench_floor(args)
     elif args.what == "solves":
         bench_solves(args)
     elif args.what == "profile":

@@ -19,7 +19,7 @@ palindromic red-black-...-red sequence, in one thread), the V-cycle is a symmetr
 valid CG preconditioner. Every level solves for a correction from zero, so the first red sweep is fused
 with zeroing ("from_zero").
 
-Two launch layouts of the same V-cycle (PressureOptions.multigrid_layout; docs/BENCHMARKS.md, liquid
+Three launch layouts of the same V-cycle (PressureOptions.multigrid_layout; docs/BENCHMARKS.md, liquid
 solver, for the node and byte counts):
 
 - "separate": one kernel per half sweep, residual, restriction and prolongation on every level and a
@@ -33,8 +33,18 @@ solver, for the node and byte counts):
   CG's r.z (``smooth_red_black_dot``). (d) The coarse end of the hierarchy (levels of a few thousand
   cells, launch-bound) runs as one block of threads (``coarse_vcycle``), its phases separated by
   block barriers instead of graph nodes. Each cell value is computed by the same operations in the
-  same order as in "separate", so on the CPU both layouts give the same bits.
+  same order as in "separate", so on the CPU both layouts give the same bits. Measured slower than
+  "separate" on the H100 and H200: (a)-(c) cost more in the kernels than they save, and each phase
+  of (d) is a global-memory round trip on one SM, as dear as the graph node it replaces.
+- "shared": the separate kernels above the block, and the coarse end as one block whose level data
+  (the three beta, b, x and r of every level) live in shared memory for the whole block V-cycle
+  (``shared_coarse_vcycle``): the coefficients and the top level's b are loaded once
+  per call, the top level's x is written back at the end, and in between a phase is a few
+  shared-memory accesses per cell and a barrier. The block runs the same ``block_vcycle`` as (d),
+  on the same cell functions, so on the CPU this layout too gives the separate layout's bits.
 """
+
+import math
 
 import warp as wp
 
@@ -362,12 +372,30 @@ def solve_coarsest(pairs: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b
     remove_mean(x)
 
 
-# --- the coarse end of the hierarchy in one block (fused layout) ------------------------------
+# --- the coarse end of the hierarchy in one block (fused and shared layouts) ----------------------
+#
+# The block's levels (levels[_block_start:] of fluid.PressureSolver) live in one packed float32
+# buffer, in the order coarse_end_packing gives: the three beta of every level and the top level's
+# b first (what the shared layout loads), then x, r and the lower levels' b (what the block computes
+# itself). Each level's arrays are wp.array views of that buffer, built in the kernel from its base
+# address and the level's offsets (``packed_level``): in global memory for "fused", in a shared
+# tile for "shared". So one V-cycle function (``block_vcycle``) and the same @wp.func cell pieces as
+# the separate kernels serve both, and in shared memory a thread reads and writes cells with plain
+# loads and stores (tile element writes, t[i] = v and tile_scatter_masked, carry a block barrier
+# each: warp/native/tile.h tile_element_assign, tile_scatter_masked); the phases are separated by
+# block_barrier as before.
+
+PACK_GRANULE = 128
+"""The packed buffer holds a multiple of this many float32, so coarse ends of nearly the same size
+share one compiled shared-layout kernel (its tile size is a compile-time constant)."""
+
+CPU_BLOCK_ARENA_BYTES = 256 * 1024
+"""Warp's fixed per-block arena for shared tiles on the CPU (warp/native/tile.h, WP_MAX_CPU_SHARED)."""
 
 
 @wp.struct
 class Level:
-    """One level's arrays for coarse_vcycle (``r`` is unused on the coarsest level)."""
+    """One level's arrays for block_vcycle (``r`` is ``x`` on the coarsest level, where it is unused)."""
 
     beta_x: Array3
     beta_y: Array3
@@ -377,22 +405,122 @@ class Level:
     r: Array3
 
 
+@wp.struct
+class LevelLayout:
+    """Where one block level's arrays lie in the packed buffer (offsets in float32 elements, from
+    coarse_end_packing) and its cells per axis."""
+
+    shape: wp.vec3i
+    beta_x: int
+    beta_y: int
+    beta_z: int
+    b: int
+    x: int
+    r: int
+
+
+LEVEL_ARRAYS = ("beta_x", "beta_y", "beta_z", "b", "x", "r")
+
+
+def level_array_shape(name: str, shape: tuple[int, int, int]) -> tuple[int, int, int]:
+    """Shape of a level's array ``name`` (LEVEL_ARRAYS): cells, or one more face along its axis for beta."""
+    axis = {"beta_x": 0, "beta_y": 1, "beta_z": 2}.get(name)
+    return tuple(n + (1 if a == axis else 0) for a, n in enumerate(shape))
+
+
+def coarse_end_packing(shapes: list[tuple[int, int, int]]) -> tuple[list[dict], int]:
+    """Offsets in the packed buffer of every array of the block's levels ``shapes`` (top level first),
+    in float32 elements: the three beta of every level, then the top level's b (written by the
+    restriction above the block): this part, everything before the top level's x, is what the
+    shared layout copies in. Then the top level's x (copied back out for the prolongation above the
+    block), its r, and each lower level's b, x, r, which the block computes from zero. The coarsest
+    level's r is its x (no residual is formed there). The top level's x starts on a 16-byte
+    boundary and is padded to whole 16-byte vectors, so both copies use vector loads and stores
+    (block_copy). Returns (offsets per level: name -> offset, buffer size, a multiple of PACK_GRANULE)."""
+    offsets = [{} for _ in shapes]
+    cursor = 0
+
+    def place(level: int, name: str) -> None:
+        nonlocal cursor
+        offsets[level][name] = cursor
+        cursor += math.prod(level_array_shape(name, shapes[level]))
+
+    def align_vector() -> None:
+        nonlocal cursor
+        cursor = -(-cursor // 4) * 4
+
+    for level in range(len(shapes)):
+        for name in ("beta_x", "beta_y", "beta_z"):
+            place(level, name)
+    place(0, "b")
+    align_vector()  # the loaded part ends, and the top level's x starts, on a 16-byte boundary
+    place(0, "x")
+    align_vector()  # x goes out in whole 16-byte vectors
+    last = len(shapes) - 1
+    for level in range(len(shapes)):
+        for name in ("r",) if level == 0 else ("b", "x", "r"):
+            if name == "r" and level == last:
+                offsets[level]["r"] = offsets[level]["x"]
+            else:
+                place(level, name)
+    return offsets, -(-cursor // PACK_GRANULE) * PACK_GRANULE
+
+
+def block_shared_bytes_limit(device, lanes: int) -> int:
+    """Bytes of shared tiles one block may allocate: on CUDA the device's opt-in maximum per block
+    (Warp raises a kernel's dynamic shared memory to what its tiles need, warp/_src/context.py
+    configure_smem) less the 4 B per lane of Warp's static tile allocator (tile.h smem_base); on the
+    CPU Warp's fixed block arena."""
+    if device.is_cuda:
+        return device.max_shared_memory_per_block - 4 * lanes
+    return CPU_BLOCK_ARENA_BYTES
+
+
 @wp.func_native("WP_TILE_SYNC();")
 def block_barrier():
-    """__syncthreads on CUDA (global writes of the block before it are visible to the block after
-    it); on the CPU the cooperative-block barrier, a no-op for a one-lane block."""
+    """__syncthreads on CUDA (shared and global writes of the block before it are visible to the
+    block after it); on the CPU the cooperative-block barrier, a no-op for a one-lane block."""
+    ...
+
+
+@wp.func_native("return (uint64_t)(t.data.ptr);")
+def shared_address(t: wp.tile(dtype=wp.float32, shape=tuple[int, ...])) -> wp.uint64:
+    """Address of a shared tile's first element (a generic address on CUDA, so wp.array views of it
+    compile to ordinary loads and stores; the block's arena on the CPU, the same for every lane)."""
     ...
 
 
 @wp.func
-def level_shape(a: Array3) -> wp.vec3i:
-    return wp.vec3i(a.shape[0], a.shape[1], a.shape[2])
+def packed_array(base: wp.uint64, offset: int, nx: int, ny: int, nz: int) -> Array3:
+    """The (nx, ny, nz) float32 array at element ``offset`` of the packed buffer at ``base``."""
+    return wp.array(ptr=base + wp.uint64(4 * offset), shape=(nx, ny, nz), dtype=wp.float32)
 
 
 @wp.func
-def block_smooth(phase: int, color: int, from_zero: int, level: Level, x_coarse: Array3, lane: int, lanes: int):
-    """smooth_cell over the level, the block's lanes striding over its cells; then a barrier."""
-    n = level_shape(level.x)
+def packed_level(base: wp.uint64, layout: LevelLayout) -> Level:
+    """The views of one level's arrays in the packed buffer at ``base``."""
+    n = layout.shape
+    level = Level()
+    level.beta_x = packed_array(base, layout.beta_x, n[0] + 1, n[1], n[2])
+    level.beta_y = packed_array(base, layout.beta_y, n[0], n[1] + 1, n[2])
+    level.beta_z = packed_array(base, layout.beta_z, n[0], n[1], n[2] + 1)
+    level.b = packed_array(base, layout.b, n[0], n[1], n[2])
+    level.x = packed_array(base, layout.x, n[0], n[1], n[2])
+    level.r = packed_array(base, layout.r, n[0], n[1], n[2])
+    return level
+
+
+# The block phases below take a level's LevelLayout (9 integers) and build the views they use
+# themselves, so no array descriptors (~10 registers each) stay live from one phase to the next.
+
+
+@wp.func
+def block_smooth(phase: int, color: int, from_zero: int, base: wp.uint64, layout: LevelLayout, coarse_layout: LevelLayout, lane: int, lanes: int):
+    """smooth_cell over the level, the block's lanes striding over its cells; then a barrier.
+    ``coarse_layout``: the next coarser level (x_coarse of PHASE_PROLONGED_BLACK; any level otherwise)."""
+    level = packed_level(base, layout)
+    x_coarse = packed_level(base, coarse_layout).x
+    n = layout.shape
     for index in range(lane, n[0] * n[1] * n[2], lanes):
         c = cell_of(index, n)
         smooth_cell(phase, color, from_zero, level.beta_x, level.beta_y, level.beta_z, level.b, x_coarse, level.x, c[0], c[1], c[2])
@@ -400,60 +528,126 @@ def block_smooth(phase: int, color: int, from_zero: int, level: Level, x_coarse:
 
 
 @wp.func
-def block_residual_and_restrict(fine: Level, b_coarse: Array3, lane: int, lanes: int):
-    """fine.r = fine.b - A fine.x; barrier; b_coarse = R fine.r; barrier."""
-    n = level_shape(fine.x)
+def block_residual_and_restrict(base: wp.uint64, layout: LevelLayout, coarse_layout: LevelLayout, lane: int, lanes: int):
+    """fine.r = fine.b - A fine.x; barrier; coarse.b = R fine.r; barrier."""
+    fine = packed_level(base, layout)
+    n = layout.shape
     for index in range(lane, n[0] * n[1] * n[2], lanes):
         c = cell_of(index, n)
         fine.r[c[0], c[1], c[2]] = residual_value(fine.beta_x, fine.beta_y, fine.beta_z, fine.b, fine.x, c[0], c[1], c[2])
     block_barrier()
-    nc = level_shape(b_coarse)
+    b_coarse = packed_level(base, coarse_layout).b
+    nc = coarse_layout.shape
     for index in range(lane, nc[0] * nc[1] * nc[2], lanes):
         c = cell_of(index, nc)
         b_coarse[c[0], c[1], c[2]] = restriction(fine.r, 0.0, nc, c[0], c[1], c[2])
     block_barrier()
 
 
+@wp.func
+def block_vcycle(base: wp.uint64, layouts: wp.array(dtype=LevelLayout), sweeps: int, coarsest_pairs: int, lane: int, lanes: int):
+    """x of the top level = the V-cycle of the packed levels (``layouts``, top first) applied to its
+    b, by the block's lanes: the same phases as the separate kernels (pre-smoothing, residual,
+    restriction down; the projected coarsest solve; prolongation and post-smoothing up), each over
+    the level's cells with the lanes striding, separated by block barriers instead of graph nodes.
+    For the coarse end of the hierarchy, where every phase is a few thousand cells or fewer. The top
+    level is never the finest, so no mean is removed before restriction (restrict_residual does
+    that once, on the finest)."""
+    last = layouts.shape[0] - 1
+    for l in range(last):
+        fine = layouts[l]
+        block_smooth(PHASE_FROM_ZERO_PAIR, 0, 0, base, fine, fine, lane, lanes)
+        for _s in range(sweeps - 1):
+            block_smooth(PHASE_HALF_SWEEP, 0, 0, base, fine, fine, lane, lanes)
+            block_smooth(PHASE_HALF_SWEEP, 1, 0, base, fine, fine, lane, lanes)
+        block_residual_and_restrict(base, fine, layouts[l + 1], lane, lanes)
+    # coarsest: Pi G Pi b as in solve_coarsest, the half sweeps spread over the lanes
+    coarsest = layouts[last]
+    if lane == 0:
+        remove_mean(packed_level(base, coarsest).b)
+    block_barrier()
+    block_smooth(PHASE_HALF_SWEEP, 0, 1, base, coarsest, coarsest, lane, lanes)
+    for _p in range(coarsest_pairs):
+        block_smooth(PHASE_HALF_SWEEP, 1, 0, base, coarsest, coarsest, lane, lanes)
+        block_smooth(PHASE_HALF_SWEEP, 0, 0, base, coarsest, coarsest, lane, lanes)
+    if lane == 0:
+        remove_mean(packed_level(base, coarsest).x)
+    block_barrier()
+    for step in range(last):
+        fine = layouts[last - 1 - step]
+        block_smooth(PHASE_PROLONGED_BLACK, 1, 0, base, fine, layouts[last - step], lane, lanes)
+        block_smooth(PHASE_HALF_SWEEP, 0, 0, base, fine, fine, lane, lanes)
+        for _s in range(sweeps - 1):
+            block_smooth(PHASE_HALF_SWEEP, 1, 0, base, fine, fine, lane, lanes)
+            block_smooth(PHASE_HALF_SWEEP, 0, 0, base, fine, fine, lane, lanes)
+
+
 COARSE_BLOCK_MAX_LANES = 512
-"""Threads of the coarse_vcycle block on CUDA (its __launch_bounds__, so the compiler keeps the
+"""Threads of the coarse-end block on CUDA (its __launch_bounds__, so the compiler keeps the
 registers within what a 512-thread block may use)."""
 
 
 @wp.kernel(launch_bounds=COARSE_BLOCK_MAX_LANES)
-def coarse_vcycle(levels: wp.array(dtype=Level), sweeps: int, coarsest_pairs: int):
-    """levels[0].x = the V-cycle of levels[0 ..] applied to levels[0].b, in one block (launched
-    tiled, dim 1): the same phases as the separate kernels (pre-smoothing, residual, restriction
-    down; the projected coarsest solve; prolongation and post-smoothing up), each over the level's
-    cells with the lanes striding, separated by block barriers instead of graph nodes. For the
-    coarse end of the hierarchy, where every phase is a few thousand cells or fewer. levels[0] is
-    never the finest level, so no mean is removed before restriction (restrict_residual does that
-    once, on the finest)."""
+def coarse_vcycle(packed: wp.array(dtype=wp.float32), layouts: wp.array(dtype=LevelLayout), sweeps: int, coarsest_pairs: int):
+    """Fused layout: block_vcycle on the packed levels in global memory, in one block (launched
+    tiled, dim 1). Measured (docs/BENCHMARKS.md, runs 3 and 4): each phase is a global-memory round
+    trip on one SM plus a barrier, ~2.4 us, what the graph node it replaces costs."""
     _block, lane = wp.tid()
-    lanes = wp.block_dim()
-    last = levels.shape[0] - 1
-    for l in range(last):
-        fine = levels[l]
-        block_smooth(PHASE_FROM_ZERO_PAIR, 0, 0, fine, fine.x, lane, lanes)
-        for _s in range(sweeps - 1):
-            block_smooth(PHASE_HALF_SWEEP, 0, 0, fine, fine.x, lane, lanes)
-            block_smooth(PHASE_HALF_SWEEP, 1, 0, fine, fine.x, lane, lanes)
-        block_residual_and_restrict(fine, levels[l + 1].b, lane, lanes)
-    # coarsest: Pi G Pi b as in solve_coarsest, the half sweeps spread over the lanes
-    coarsest = levels[last]
-    if lane == 0:
-        remove_mean(coarsest.b)
-    block_barrier()
-    block_smooth(PHASE_HALF_SWEEP, 0, 1, coarsest, coarsest.x, lane, lanes)
-    for _p in range(coarsest_pairs):
-        block_smooth(PHASE_HALF_SWEEP, 1, 0, coarsest, coarsest.x, lane, lanes)
-        block_smooth(PHASE_HALF_SWEEP, 0, 0, coarsest, coarsest.x, lane, lanes)
-    if lane == 0:
-        remove_mean(coarsest.x)
-    block_barrier()
-    for step in range(last):
-        fine = levels[last - 1 - step]
-        block_smooth(PHASE_PROLONGED_BLACK, 1, 0, fine, levels[last - step].x, lane, lanes)
-        block_smooth(PHASE_HALF_SWEEP, 0, 0, fine, fine.x, lane, lanes)
-        for _s in range(sweeps - 1):
-            block_smooth(PHASE_HALF_SWEEP, 1, 0, fine, fine.x, lane, lanes)
-            block_smooth(PHASE_HALF_SWEEP, 0, 0, fine, fine.x, lane, lanes)
+    block_vcycle(wp.uint64(packed.ptr), layouts, sweeps, coarsest_pairs, lane, wp.block_dim())
+
+
+@wp.func
+def block_copy(source: wp.uint64, destination: wp.uint64, count: int, lane: int, lanes: int):
+    """``count`` float32, rounded up to whole 16-byte vectors, from ``source`` to ``destination``
+    (both 16-byte aligned: coarse_end_packing places and pads what is copied), the lanes striding."""
+    vectors = (count + 3) // 4
+    src = wp.array(ptr=source, shape=(vectors,), dtype=wp.vec4)
+    dst = wp.array(ptr=destination, shape=(vectors,), dtype=wp.vec4)
+    for i in range(lane, vectors, lanes):
+        dst[i] = src[i]
+
+
+SHARED_BLOCK_LANES = 384
+"""Default threads of the shared layout's block on CUDA. Its kernel is compiled with launch bounds
+equal to its lanes; ptxas (sm_90) then gives it 168 registers and no spills at 384 lanes, 254 at
+256, while at 512 lanes (128 registers) the block V-cycle spilled ~50 values per thread, the
+partial sums of the restriction's unrolled 4x4x4 gather among them."""
+
+
+def make_shared_coarse_vcycle(floats: int, lanes: int):
+    """Shared layout: a kernel that runs block_vcycle with the packed levels in a shared tile of
+    ``floats`` float32 (tile shapes are compile-time constants, so one kernel per size, and per block
+    size ``lanes``, its launch bounds: use shared_coarse_vcycle, which caches them). The part before
+    the top level's x (the coefficients and the top level's b) is copied in; after the V-cycle the
+    top level's x goes back to global memory for the prolongation above the block. The other
+    levels' x, b and r never leave the block. (Loading through a register tile, wp.tile_load, made
+    ptxas spill ~500 B per thread: 18 addresses per lane held across the load; a strided 16-byte
+    copy needs a few registers.)"""
+
+    @wp.kernel(enable_backward=False, module="unique", launch_bounds=lanes)
+    def shared_coarse_vcycle_kernel(packed: wp.array(dtype=wp.float32), layouts: wp.array(dtype=LevelLayout), sweeps: int, coarsest_pairs: int):
+        _block, lane = wp.tid()
+        block_lanes = wp.block_dim()
+        storage = wp.tile_empty(shape=floats, dtype=wp.float32, storage="shared")
+        base = shared_address(storage)
+        top = layouts[0]
+        block_copy(wp.uint64(packed.ptr), base, top.x, lane, block_lanes)
+        block_barrier()
+        block_vcycle(base, layouts, sweeps, coarsest_pairs, lane, block_lanes)
+        # the V-cycle's last phase ended with a barrier: x is final for every lane
+        n = top.shape
+        offset = wp.uint64(4 * top.x)
+        block_copy(base + offset, wp.uint64(packed.ptr) + offset, n[0] * n[1] * n[2], lane, block_lanes)
+
+    return shared_coarse_vcycle_kernel
+
+
+_shared_coarse_vcycle_kernels: dict[tuple[int, int], wp.Kernel] = {}
+
+
+def shared_coarse_vcycle(floats: int, lanes: int):
+    """The shared-layout kernel for a packed buffer of ``floats`` float32 run by ``lanes`` threads (cached)."""
+    key = (floats, lanes)
+    if key not in _shared_coarse_vcycle_kernels:
+        _shared_coarse_vcycle_kernels[key] = make_shared_coarse_vcycle(floats, lanes)
+    return _shared_coarse_vcycle_kernels[key]

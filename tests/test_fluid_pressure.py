@@ -267,17 +267,13 @@ def test_repeated_solves_are_identical(method, device):
     assert true <= 1e-6
 
 
-@pytest.mark.parametrize("options", [dict(), dict(coarse_block_lanes=32), dict(coarse_block_cells=0), dict(smoothing_sweeps=2)], ids=["default", "lanes32", "no-block", "V22"])
-def test_fused_multigrid_layout_matches_separate(options, device):
-    """The fused multigrid layout (fewer launches: from-zero pair, prolongation fused with the
-    black sweep, r.z in the finest red sweep, the coarse levels in one block) is the same V-cycle
-    as the separate one. Each cell value is computed by the same float32 operations in the same
-    order, so on the CPU z = M r and the whole solve agree to the bit; with 32 cooperative lanes in
-    the block (wp.config.enable_cpu_blocks, fibers switching at the barriers) a missing barrier
-    shows as a wrong z (checked by removing one by hand: 39 instead of 8 iterations at 16^3). On CUDA the compiler may
-    contract multiply-adds differently per kernel: z to 1e-5 of its size (a few float32 roundings
-    amplified by ~10 levels of sweeps), the same iterations (+-1) and phi to the solve's 1e-6."""
-    shape = (20, 13, 9)  # odd sizes: phantom coarse cells; 5 levels, the block from level 1
+def layout_results(layouts, options, device):
+    """z = M a and a whole cold solve of a (to 1e-6) on the 20 x 13 x 9 lattice problem, per
+    multigrid layout: {layout: (z, phi, stats)}. Odd sizes (phantom coarse cells), density jumps of
+    2.7 at the sphere surfaces; 5 levels, the block (default coarse_block_cells) from level 1. With
+    wp.config.enable_cpu_blocks a block of several lanes runs them as cooperative CPU fibers,
+    switching at the barriers, so a missing barrier shows as a wrong z."""
+    shape = (20, 13, 9)
     grid = FluidGrid(shape=shape, spacing=1e-3)
     rho = lattice_density(shape, radius=3.0, pitch=7).astype(np.float32)
     a = np.random.default_rng(11).standard_normal(shape)
@@ -285,8 +281,8 @@ def test_fused_multigrid_layout_matches_separate(options, device):
     enable_cpu_blocks = wp.config.enable_cpu_blocks
     wp.config.enable_cpu_blocks = True
     try:
-        results = []
-        for layout in ("separate", "fused"):
+        results = {}
+        for layout in layouts:
             opts = PressureOptions(method="multigrid", warm_start=False, multigrid_layout=layout, **options)
             solver = PressureSolver(grid, options=opts, device=device)
             solver.set_density(wp.array(rho, device=device))
@@ -295,19 +291,66 @@ def test_fused_multigrid_layout_matches_separate(options, device):
             solver.rhs.assign(a.astype(np.float32))
             x = wp.zeros(shape, dtype=wp.float64, device=device)
             solver.solve(solution_in=x, solution_out=x)
-            results.append((z.numpy(), x.numpy(), solver.stats()))
+            results[layout] = (z.numpy(), x.numpy(), solver.stats())
     finally:
         wp.config.enable_cpu_blocks = enable_cpu_blocks
-    (z_sep, x_sep, stats_sep), (z_fused, x_fused, stats_fused) = results
-    assert stats_fused.unconverged_solves == 0 and stats_fused.relative_residual <= 1e-6
+    return results
+
+
+def assert_same_as_separate(results, layout, device):
+    """``layout`` against "separate": on the CPU z, phi and the iterations to the bit. On CUDA the
+    compiler may contract multiply-adds differently per kernel: z to 1e-5 of its size (a few float32
+    roundings amplified by ~10 levels of sweeps), the same iterations (+-1) and phi to the solve's 1e-6."""
+    (z_sep, x_sep, stats_sep), (z, x, stats) = results["separate"], results[layout]
+    assert stats.unconverged_solves == 0 and stats.relative_residual <= 1e-6
     if wp.get_device(device).is_cpu:
-        np.testing.assert_array_equal(z_fused, z_sep)
-        np.testing.assert_array_equal(x_fused, x_sep)
-        assert stats_fused.iterations == stats_sep.iterations
+        np.testing.assert_array_equal(z, z_sep)
+        np.testing.assert_array_equal(x, x_sep)
+        assert stats.iterations == stats_sep.iterations
+        assert stats.relative_residual == stats_sep.relative_residual
     else:
-        np.testing.assert_allclose(z_fused, z_sep, rtol=0, atol=1e-5 * np.abs(z_sep).max())
-        np.testing.assert_allclose(x_fused, x_sep, rtol=0, atol=1e-6 * np.abs(x_sep).max())
-        assert abs(stats_fused.iterations - stats_sep.iterations) <= 1
+        np.testing.assert_allclose(z, z_sep, rtol=0, atol=1e-5 * np.abs(z_sep).max())
+        np.testing.assert_allclose(x, x_sep, rtol=0, atol=1e-6 * np.abs(x_sep).max())
+        assert abs(stats.iterations - stats_sep.iterations) <= 1
+
+
+@pytest.mark.parametrize("options", [dict(), dict(coarse_block_lanes=32), dict(coarse_block_cells=0), dict(smoothing_sweeps=2)], ids=["default", "lanes32", "no-block", "V22"])
+def test_fused_multigrid_layout_matches_separate(options, device):
+    """The fused multigrid layout (fewer launches: from-zero pair, prolongation fused with the
+    black sweep, r.z in the finest red sweep, the coarse levels in one block) is the same V-cycle
+    as the separate one. Each cell value is computed by the same float32 operations in the same
+    order, so on the CPU z = M r and the whole solve agree to the bit; with 32 cooperative lanes in
+    the block a missing barrier shows as a wrong z (checked by removing one by hand: 39 instead of
+    8 iterations at 16^3)."""
+    assert_same_as_separate(layout_results(("separate", "fused"), options, device), "fused", device)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [dict(), dict(smoothing_sweeps=2), dict(coarse_block_lanes=32), dict(coarse_block_lanes=32, smoothing_sweeps=2),
+     dict(coarse_block_lanes=32, coarse_block_cells=60)],
+    ids=["V11", "V22", "lanes32-V11", "lanes32-V22", "lanes32-block-from-level2"],
+)
+def test_shared_multigrid_layout_matches_separate(options, device):
+    """The shared layout (the separate kernels above the coarse end, the coarse end as one block
+    with its levels in shared memory) is the separate V-cycle: the block runs the same cell
+    functions on views of a shared tile, so on the CPU z = M r and the whole solve agree to the bit,
+    with one lane and with 32 cooperative lanes, for V(1,1) and V(2,2), and with the block from
+    level 2 (5 x 4 x 3 cells) so that two levels keep their own kernels. Checked by hand that the
+    32-lane cases catch a missing barrier, where the one-lane cases pass: without the one between
+    residual and restriction in block_residual_and_restrict (15 instead of 8 iterations, z off by
+    350), and without the one after the shared layout's load of the coefficients."""
+    assert_same_as_separate(layout_results(("separate", "shared"), options, device), "shared", device)
+
+
+def test_shared_multigrid_layout_refuses_a_coarse_end_too_big_for_shared_memory(device):
+    """A coarse end that does not fit one block's shared memory is refused when the solver is built,
+    naming the option to lower: here the 32^3 level (6 float32 arrays, ~800 KB) of a 64^3 grid."""
+    grid = FluidGrid(shape=(64, 64, 64), spacing=1e-3)
+    with pytest.raises(ValueError, match="coarse_block_cells"):
+        PressureSolver(grid, options=PressureOptions(multigrid_layout="shared", coarse_block_cells=40000), device=device)
+    solver = PressureSolver(grid, options=PressureOptions(multigrid_layout="shared"), device=device)
+    assert 0 < solver.block_shared_bytes <= 48 * 1024  # 8^3 and below: fits any CUDA device's default
 
 
 # --- the dots: block partials summed in a fixed order (kernels/pressure.py PARTIALS) ------------
@@ -386,7 +429,7 @@ PINNED_SOLVES = {
 }
 
 
-@pytest.mark.parametrize("method, layout", [("jacobi", "separate"), ("multigrid", "separate"), ("multigrid", "fused")])
+@pytest.mark.parametrize("method, layout", [("jacobi", "separate"), ("multigrid", "separate"), ("multigrid", "fused"), ("multigrid", "shared")])
 def test_solves_match_the_atomic_version(method, layout, device, cpu_blocks):
     """The change from atomics to partials changes no solve: the same iterations and residual as
     before (PINNED_SOLVES) on the CPU to round-off (bits, in fact), and, with 7 blocks of 32 lanes

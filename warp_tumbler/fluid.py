@@ -44,7 +44,8 @@ __all__ = [
 
 TIME_SCHEMES = ("euler", "ab2")
 PRESSURE_METHODS = ("multigrid", "jacobi")
-MULTIGRID_LAYOUTS = ("fused", "separate")
+MULTIGRID_LAYOUTS = ("fused", "separate", "shared")
+BLOCK_LAYOUTS = ("fused", "shared")  # the layouts that run the coarse end as one block
 
 _CUDA_BLOCK = 256  # threads per block of the tiled (reducing) kernels on CUDA; the CPU runs 1
 _BLOCKS_PER_SM = 8  # 8 x 256 threads fill an H100 SM (2048 resident threads)
@@ -173,18 +174,22 @@ class PressureOptions:
     """Multigrid: coarsen until no axis has more cells than this (the coarsest level is solved by a
     single thread, mean removal plus the sweeps above, so keep it tiny)."""
     multigrid_layout: str = "separate"
-    """Multigrid: "separate" (one kernel per half sweep, residual, restriction, prolongation) or
-    "fused" (fewer launches: kernels/multigrid.py); the same V-cycle, the same bits on the CPU. On
-    an H200 the fused layout was slower (2.92 against 2.58 ms per warm seed-grid solve, 417 against
-    368 us per iteration, docs/BENCHMARKS.md): its one-block coarse end pays a global-memory round
-    trip per barrier, about what the graph nodes it replaces cost; fused without that block
-    (coarse_block_cells=0) is not yet measured."""
+    """Multigrid: "separate" (one kernel per half sweep, residual, restriction, prolongation),
+    "fused" (fewer launches) or "shared" (separate above the coarse end, the coarse end as one block
+    with its level data in shared memory); kernels/multigrid.py. The same V-cycle, the same bits on
+    the CPU. On the H100 fused was slower (2.98 against 2.60 ms per warm seed-grid solve, 426
+    against 371 us per iteration, docs/BENCHMARKS.md run 4): its one-block coarse end pays a
+    global-memory round trip per barrier, about what the graph nodes it replaces cost; "shared" keeps
+    those round trips inside shared memory (not yet measured on a GPU)."""
     coarse_block_cells: int = 2048
-    """Fused layout: the levels below the finest with at most this many cells run as one block of
-    threads (one launch for the coarse end of the V-cycle); 0 puts only the coarsest level there."""
+    """Fused and shared layouts: the levels below the finest with at most this many cells run as one
+    block of threads (one launch for the coarse end of the V-cycle); 0 puts only the coarsest level
+    there. Shared: the block's levels must fit one block's shared memory (PressureSolver raises a
+    ValueError naming this option otherwise; the seed grid's 2048-cell coarse end needs 54 KiB)."""
     coarse_block_lanes: int = 0
-    """Fused layout: threads of that block (0: 512 on CUDA, at most 512; 1 on the CPU, which runs the
-    phases in order)."""
+    """Fused and shared layouts: threads of that block, at most 512 (0: 512 for fused and 384 for
+    shared on CUDA, kernels/multigrid.py SHARED_BLOCK_LANES; 1 on the CPU, which runs the phases in
+    order)."""
 
     def __post_init__(self):
         if self.method not in PRESSURE_METHODS:
@@ -362,29 +367,64 @@ class PressureSolver:
         shapes = [self.grid.shape]
         while max(shapes[-1]) > self.options.coarsest_cells_per_axis:
             shapes.append(tuple((n + 1) // 2 for n in shapes[-1]))
-        for index, shape in enumerate(shapes):
+        # fused and shared layouts: levels[_block_start:] run as one block, never the finest (its b
+        # and x are CG's r and z); a one-level hierarchy has no block (the one-thread coarsest solve)
+        small = [i for i, s in enumerate(shapes) if i > 0 and s[0] * s[1] * s[2] <= self.options.coarse_block_cells]
+        self._block_start = min(small + [len(shapes) - 1])
+        default_lanes = mgk.SHARED_BLOCK_LANES if self.options.multigrid_layout == "shared" else mgk.COARSE_BLOCK_MAX_LANES
+        self._block_lanes = self.options.coarse_block_lanes or (default_lanes if self.device.is_cuda else 1)
+        self._block_kernel = None
+        self.block_shared_bytes = 0
+        """Shared layout: bytes of the coarse-end block's shared tile (0 otherwise)."""
+        self.block_loaded_bytes = 0
+        """Shared layout: bytes the block copies in from global memory per V-cycle (its levels' beta and
+        the top level's b: kernels/multigrid.py coarse_end_packing)."""
+        blocked = self.options.multigrid_layout in BLOCK_LAYOUTS and self._block_start > 0
+        for index, shape in enumerate(shapes[: self._block_start] if blocked else shapes):
             if index == 0:
                 beta, x, b = self.beta, self._z, self._r
             else:
-                beta = tuple(wp.zeros(tuple(n + (1 if a == axis else 0) for a, n in enumerate(shape)), dtype=wp.float32, device=self.device) for axis in range(3))
+                beta = tuple(wp.zeros(mgk.level_array_shape(name, shape), dtype=wp.float32, device=self.device) for name in ("beta_x", "beta_y", "beta_z"))
                 x = wp.zeros(shape, dtype=wp.float32, device=self.device)
                 b = wp.zeros(shape, dtype=wp.float32, device=self.device)
             r = wp.zeros(shape, dtype=wp.float32, device=self.device) if index < len(shapes) - 1 else None
             self._levels.append(_Level(shape=shape, beta=beta, x=x, b=b, r=r))
-        # fused layout: levels[_block_start:] run as one block (never the finest, unless it is the only level)
-        small = [i for i, s in enumerate(shapes) if i > 0 and s[0] * s[1] * s[2] <= self.options.coarse_block_cells]
-        self._block_start = min(small + [len(shapes) - 1])
-        self._block_levels = (wp.array([self._level_struct(lev) for lev in self._levels[self._block_start:]], dtype=mgk.Level, device=self.device)
-                              if self.options.multigrid_layout == "fused" and not self._jacobi else None)
-        self._block_lanes = self.options.coarse_block_lanes or (mgk.COARSE_BLOCK_MAX_LANES if self.device.is_cuda else 1)
+        if blocked:
+            self._pack_block_levels(shapes[self._block_start:])
 
-    @staticmethod
-    def _level_struct(level: _Level):
-        s = mgk.Level()
-        s.beta_x, s.beta_y, s.beta_z = level.beta
-        s.b, s.x = level.b, level.x
-        s.r = level.r if level.r is not None else level.x  # unused on the coarsest level
-        return s
+    def _pack_block_levels(self, shapes: list[tuple[int, int, int]]) -> None:
+        """The block's levels ``shapes`` (top first) as views of one packed buffer (kernels/multigrid.py,
+        coarse_end_packing), which the block kernel rebuilds from its base address: in global memory
+        (fused) or in a shared tile (shared). Shared: refuse a coarse end that does not fit one
+        block's shared memory."""
+        offsets, floats = mgk.coarse_end_packing(shapes)
+        if self.options.multigrid_layout == "shared":
+            self.block_shared_bytes = 4 * floats
+            self.block_loaded_bytes = 4 * offsets[0]["x"]
+            limit = mgk.block_shared_bytes_limit(self.device, self._block_lanes)
+            if self.block_shared_bytes > limit:
+                raise ValueError(
+                    f"PressureOptions.coarse_block_cells={self.options.coarse_block_cells} with multigrid_layout='shared': the block's "
+                    f"levels {shapes} need {self.block_shared_bytes} B of shared memory, more than the {limit} B one block of "
+                    f"{self._block_lanes} lanes can have on {self.device}; lower coarse_block_cells"
+                )
+            self._block_kernel = mgk.shared_coarse_vcycle(floats, self._block_lanes)
+        else:
+            self._block_kernel = mgk.coarse_vcycle
+        self._packed = wp.zeros(floats, dtype=wp.float32, device=self.device)
+        layouts = []
+        for index, (shape, offset) in enumerate(zip(shapes, offsets)):
+            arrays = {}
+            layout = mgk.LevelLayout()
+            layout.shape = wp.vec3i(*shape)
+            for name in mgk.LEVEL_ARRAYS:
+                array_shape = mgk.level_array_shape(name, shape)
+                arrays[name] = self._packed[offset[name]: offset[name] + math.prod(array_shape)].reshape(array_shape)
+                setattr(layout, name, offset[name])
+            layouts.append(layout)
+            r = arrays["r"] if index < len(shapes) - 1 else None
+            self._levels.append(_Level(shape=shape, beta=(arrays["beta_x"], arrays["beta_y"], arrays["beta_z"]), x=arrays["x"], b=arrays["b"], r=r))
+        self._layouts = wp.array(layouts, dtype=mgk.LevelLayout, device=self.device)
 
     # -- set-up per step --
 
@@ -410,13 +450,29 @@ class PressureSolver:
         """The V-cycle accumulates r.z itself (fused layout with the finest level outside the block)."""
         return not self._jacobi and self.options.multigrid_layout == "fused" and self._block_start > 0
 
+    @property
+    def _own_kernel_levels(self) -> int:
+        """Levels above the coarse end, each with its own kernels (then _coarse_end)."""
+        return self._block_start if self._block_kernel is not None else len(self._levels) - 1
+
+    def _coarse_end(self) -> None:
+        """The V-cycle below the levels with their own kernels: one block over levels[_block_start:]
+        (fused: packed in global memory; shared: in shared memory), else the one-thread solve of
+        the coarsest level."""
+        if self._block_kernel is not None:
+            wp.launch_tiled(self._block_kernel, dim=[1], inputs=[self._packed, self._layouts, self.options.smoothing_sweeps, self.options.coarsest_sweeps],
+                            block_dim=self._block_lanes, device=self.device)
+        else:
+            coarsest = self._levels[-1]
+            wp.launch(mgk.solve_coarsest, dim=1, inputs=[self.options.coarsest_sweeps, *coarsest.beta, coarsest.b, coarsest.x], device=self.device)
+
     def _vcycle_fused(self) -> None:
         """z = M r, the V-cycle of _vcycle in the fused layout (kernels/multigrid.py): per level above
         the block, the from-zero pair, residual and restriction; the block; prolongation fused with
         the black half sweep, then red (on the finest level accumulating r.z for CG)."""
         levels, dev = self._levels, self.device
         sweeps = self.options.smoothing_sweeps
-        for index in range(self._block_start):
+        for index in range(self._own_kernel_levels):
             fine, coarse = levels[index], levels[index + 1]
             self._smooth(fine, 0, False, kernel=mgk.smooth_from_zero_pair)
             for _ in range(sweeps - 1):
@@ -424,8 +480,8 @@ class PressureSolver:
                 self._smooth(fine, 1, from_zero=False)
             wp.launch(mgk.residual, dim=fine.shape, inputs=[*fine.beta, fine.b, fine.x, fine.r], device=dev)
             wp.launch(mgk.restrict_residual, dim=coarse.shape, inputs=[int(index == 0), self._scalars, fine.r, coarse.b], device=dev)
-        wp.launch_tiled(mgk.coarse_vcycle, dim=[1], inputs=[self._block_levels, sweeps, self.options.coarsest_sweeps], block_dim=self._block_lanes, device=dev)
-        for index in reversed(range(self._block_start)):
+        self._coarse_end()
+        for index in reversed(range(self._own_kernel_levels)):
             fine, coarse = levels[index], levels[index + 1]
             self._smooth(fine, 1, False, kernel=mgk.smooth_prolonged_black, x_coarse=coarse.x)
             for sweep in range(sweeps):
@@ -437,22 +493,24 @@ class PressureSolver:
                     self._smooth(fine, 0, from_zero=False)
 
     def _vcycle(self) -> None:
-        """z = M r: one symmetric V-cycle on level 0's (b = r, x = z)."""
+        """z = M r: one symmetric V-cycle on level 0's (b = r, x = z). Separate: every level's own
+        kernels down to the one-thread coarsest solve; shared: the same kernels above the block."""
         if self.options.multigrid_layout == "fused":
             self._vcycle_fused()
             return
-        levels = self._levels
+        levels, dev = self._levels, self.device
         sweeps = self.options.smoothing_sweeps
-        for index, (fine, coarse) in enumerate(zip(levels[:-1], levels[1:])):
+        for index in range(self._own_kernel_levels):
+            fine, coarse = levels[index], levels[index + 1]
             for sweep in range(sweeps):
                 self._smooth(fine, 0, from_zero=sweep == 0)
                 self._smooth(fine, 1, from_zero=False)
-            wp.launch(mgk.residual, dim=fine.shape, inputs=[*fine.beta, fine.b, fine.x, fine.r], device=self.device)
-            wp.launch(mgk.restrict_residual, dim=coarse.shape, inputs=[int(index == 0), self._scalars, fine.r, coarse.b], device=self.device)
-        coarsest = levels[-1]
-        wp.launch(mgk.solve_coarsest, dim=1, inputs=[self.options.coarsest_sweeps, *coarsest.beta, coarsest.b, coarsest.x], device=self.device)
-        for fine, coarse in reversed(list(zip(levels[:-1], levels[1:]))):
-            wp.launch(mgk.prolong_add, dim=fine.shape, inputs=[coarse.x, fine.x], device=self.device)
+            wp.launch(mgk.residual, dim=fine.shape, inputs=[*fine.beta, fine.b, fine.x, fine.r], device=dev)
+            wp.launch(mgk.restrict_residual, dim=coarse.shape, inputs=[int(index == 0), self._scalars, fine.r, coarse.b], device=dev)
+        self._coarse_end()
+        for index in reversed(range(self._own_kernel_levels)):
+            fine, coarse = levels[index], levels[index + 1]
+            wp.launch(mgk.prolong_add, dim=fine.shape, inputs=[coarse.x, fine.x], device=dev)
             for _ in range(sweeps):
                 self._smooth(fine, 1, from_zero=False)
                 self._smooth(fine, 0, from_zero=False)
