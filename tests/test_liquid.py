@@ -102,13 +102,13 @@ def test_coupling_hands_the_markers_reaction_back_to_the_spheres(device, body_re
     assert np.all(np.linalg.norm(after, axis=1) < np.linalg.norm(velocity, axis=1))
 
 
-def test_body_retraction_is_validated():
+def test_body_retraction_is_validated(device):
     """The key and the forced radius it leaves are checked, and the error names them."""
     with pytest.raises(ConfigError, match=r"\[liquid\] body_retraction = 2.5"):
         liquid_scene(body_retraction=2.5)
     cfg = liquid_scene(count=1, cells_per_diameter=3.0, gravity=(0.0, 0.0, 0.0), body_retraction=1.2)
     with pytest.raises(ConfigError, match=r"body_retraction = 1.2 .* forced radius of 0.4\d cells; it must stay at least 0.5"):
-        Simulation(cfg, device="cpu", position=np.array([[0.0, 0.0, 0.006]]))
+        Simulation(cfg, device=device, position=np.array([[0.0, 0.0, 0.006]]))  # the test device: a GPU machine may have no CPU compiler
 
 
 def test_liquid_run_file_has_the_midplane_and_solver_record(tmp_path, device):
