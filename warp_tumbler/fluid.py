@@ -180,7 +180,9 @@ class PressureOptions:
     the CPU. On the H100 fused was slower (2.98 against 2.60 ms per warm seed-grid solve, 426
     against 371 us per iteration, docs/BENCHMARKS.md run 4): its one-block coarse end pays a
     global-memory round trip per barrier, about what the graph nodes it replaces cost; "shared" keeps
-    those round trips inside shared memory (not yet measured on a GPU)."""
+    those round trips inside shared memory (H100, session 9: 2.48 against separate's 2.66 ms per warm
+    solve, 2.37 ms with smoothing_sweeps=2; not the default: it refuses a GPU whose per-block shared
+    memory is too small, and has not yet run inside the coupled step on a GPU)."""
     coarse_block_cells: int = 2048
     """Fused and shared layouts: the levels below the finest with at most this many cells run as one
     block of threads (one launch for the coarse end of the V-cycle); 0 puts only the coarsest level
