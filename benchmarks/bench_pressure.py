@@ -333,13 +333,12 @@ def multigrid_variants(layout: str) -> list[dict]:
     shared block sizes."""
     variants = []
     if layout in ("both", "separate"):
-        variants += [dict(multigrid_layout="separate"), dict(multigrid_layout="shared"), dict(multigrid_layout="shared", smoothing_sweeps=2)]
+        variants += [dict(multigrid_layout="separate"), dict(multigrid_layout="shared"), dict(multigrid_layout="shared", smoothing_sweeps=2),
+                     dict(multigrid_layout="separate", smoothing_sweeps=2)]
     if layout in ("both", "fused"):
         variants += [dict(multigrid_layout="fused"), dict(multigrid_layout="fused", smoothing_sweeps=2),
                      dict(multigrid_layout="fused", coarse_block_cells=16384), dict(multigrid_layout="fused", coarse_block_lanes=256),
                      dict(multigrid_layout="fused", coarse_block_cells=0)]
-    if layout in ("both", "separate"):
-        variants.append(dict(multigrid_layout="separate", smoothing_sweeps=2))
     if layout == "shared":
         variants += [dict(multigrid_layout="shared"), dict(multigrid_layout="shared", smoothing_sweeps=2),
                      dict(multigrid_layout="shared", smoothing_sweeps=2, coarse_block_lanes=256),
