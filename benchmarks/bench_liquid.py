@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import time
+import tomllib
 from collections import defaultdict
 
 import numpy as np
@@ -83,6 +84,8 @@ def main(argv=None):
     p.add_argument("--device", default=None)
     p.add_argument("--out", default=None)
     p.add_argument("--deterministic", action="store_true", help="Warp's run-to-run deterministic liquid kernels")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a scene key (a TOML value), e.g. liquid.pressure_smoothing_sweeps=2; repeatable")
     args = p.parse_args(argv)
     wp.init()
     device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
@@ -90,7 +93,11 @@ def main(argv=None):
         from warp_tumbler.determinism import enable_deterministic
 
         enable_deterministic("run_to_run")  # before the Simulation builds its solvers and graphs
-    cfg = load_config(args.scene)
+    overrides = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        overrides[key.strip()] = tomllib.loads(f"v = {value.strip()}")["v"]
+    cfg = load_config(args.scene, overrides)
     sim = Simulation(cfg, device=device)
     t0 = time.perf_counter()
     fill = sim.settle()
@@ -134,7 +141,7 @@ def main(argv=None):
             print(f"# {row['phase']:9s} {row['gpu_us_per_step']:8.1f} us/step {row['launches_per_step']:6.1f} launches  {row['kernel']}")
     speeds = np.linalg.norm(sim.state.velocity.numpy(), axis=1)
     result = {
-        "bench": "liquid", "scene": args.scene, "device": device_label(device), "deterministic": args.deterministic,
+        "bench": "liquid", "scene": args.scene, "overrides": overrides, "device": device_label(device), "deterministic": args.deterministic,
         "grid": list(stepper.grid.shape), "spheres": cfg.particles.count, "fluid_dt": sim.plan.fluid_dt,
         "dem_substeps_per_fluid_step": sim.plan.substeps_per_fluid_step,
         "settled": fill.settled, "settle_sim_s": fill.settle_time, "settle_wall_s": settle_wall,

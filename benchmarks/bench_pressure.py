@@ -5,12 +5,13 @@ tolerance sweep (solve time against the error it leaves).
     python benchmarks/bench_pressure.py sweep  --device cuda:0 --out results.jsonl
     python benchmarks/bench_pressure.py profile --device cuda:0   (GPU time per kernel of one solve)
     python benchmarks/bench_pressure.py floor                     (the floor per layout, nodes counted on the CPU)
+    python benchmarks/bench_pressure.py anatomy --device cuda:0   (in-graph time of every kernel per level)
 
 MG-PCG runs in the multigrid launch layouts (PressureOptions.multigrid_layout, kernels/multigrid.py):
-"separate" (one kernel per sweep, residual, restriction, prolongation; the default), "shared" (the
-separate kernels above the coarse end, the coarse end as one block in shared memory) and "fused";
-``--layout separate`` runs separate and shared (V(1,1), V(2,2)), ``--layout fused`` the fused
-variants, ``--layout shared`` the shared ones with other block sizes. Each MG line carries the
+"separate" (one kernel per sweep, residual, restriction, prolongation; the default) and "shared" (the
+separate kernels above the coarse end, the coarse end as one block in shared memory);
+``--layout separate`` runs both (V(1,1), V(2,2)), ``--layout shared`` the shared ones with other
+block sizes. Each MG line carries the
 layout's graph nodes and bytes per iteration and its floor (multigrid_layout_cost) beside the
 measured time per iteration; ``floor`` prints them per layout with the nodes counted on the CPU.
 
@@ -196,8 +197,7 @@ def multigrid_layout_cost(grid: FluidGrid, options: PressureOptions | None = Non
     """Graph nodes and bytes per MG-PCG iteration of one multigrid layout, counted from the kernels'
     reads and writes (float32 = 4 B, phi = 8 B; stencil neighbours and coarse values from cache),
     and the floor: nodes x GRAPH_NODE_S + bytes / bandwidth, at the copy kernel's 2.1 TB/s and at
-    the H100's nominal 3.35 TB/s. S = smoothing sweeps. Fused: levels below the block are counted
-    once. Shared: the block moves only its loaded part (coefficients and the top level's b) and the
+    the H100's nominal 3.35 TB/s. S = smoothing sweeps. Shared: the block moves only its loaded part (coefficients and the top level's b) and the
     top level's x through global memory; its barrier-separated phases (``block_phases``, each a few
     shared-memory accesses per cell) are not in the floor. The node counts are checked against the
     launches of capped solves on the CPU by counted_graph_nodes_per_iteration (``floor``)."""
@@ -208,35 +208,25 @@ def multigrid_layout_cost(grid: FluidGrid, options: PressureOptions | None = Non
     sweeps = options.smoothing_sweeps
     sweep_bytes = 24  # a half sweep: x read and written, b, 3 beta
     layout = options.multigrid_layout
-    block_levels = len(shapes) - solver._own_kernel_levels if layout in ("fused", "shared") and solver._block_kernel is not None else 0
-    # phases of the block (kernels/multigrid.py block_vcycle): per level above its coarsest the
-    # from-zero pair, 2(S-1) half sweeps, residual, restriction, prolonged black, red, 2(S-1) half
-    # sweeps; on the coarsest two mean removals and 1 + 2 x coarsest_sweeps half sweeps; shared: the load
-    block_phases = (4 * sweeps + 1) * (block_levels - 1) + 3 + 2 * options.coarsest_sweeps + int(layout == "shared") if block_levels else 0
+    block_levels = len(shapes) - solver._own_kernel_levels if layout == "shared" and solver._block_kernel is not None else 0
+    # phases of the block (kernels/multigrid.py block_vcycle): per level above its coarsest 2S + 2S
+    # half sweeps, residual, restriction, prolongation; on the coarsest two mean removals and
+    # 1 + 2 x coarsest_sweeps half sweeps; the load
+    block_phases = (4 * sweeps + 3) * (block_levels - 1) + 3 + 2 * options.coarsest_sweeps + 1 if block_levels else 0
     block_bytes = 0
-    if layout in ("separate", "shared"):
-        # CG: dot_rz 8, update_direction (z, p -> p) 12, apply (p, 3 beta -> q) 20, update_solution 40;
-        # nodes: those four, replace_residual, iterate_scalars and the three one-block sums of the
-        # partials that a kernel reads next (r.z, p.Ap, r.r: kernels/pressure.py, PARTIALS)
-        cg_bytes, cg_nodes = 80, 9
-        # 2S + 2S half sweeps (the first from zero: no x read), residual (x, b, 3 beta -> r) 24,
-        # restriction (r) 4, prolongation (x r/w) 8
-        level_bytes = 4 * sweeps * sweep_bytes - 4 + 24 + 4 + 8
-        level_nodes = 4 * sweeps + 3
-        outside = solver._own_kernel_levels  # levels with their own kernels; then the block or the one-thread coarsest solve
-        if layout == "shared" and block_levels:
-            block_bytes = solver.block_loaded_bytes + 4 * cells[outside]  # load; the top level's x back
-            mg_bytes = cg_bytes * cells[0] + level_bytes * sum(cells[:outside]) + block_bytes
-        else:
-            mg_bytes = cg_bytes * cells[0] + level_bytes * sum(cells[: len(shapes) - 1])
+    # CG: dot_rz 8, update_direction (z, p -> p) 12, apply (p, 3 beta -> q) 20, update_solution 40;
+    # nodes: those four, replace_residual, iterate_scalars and the three one-block sums of the
+    # partials that a kernel reads next (r.z, p.Ap, r.r: kernels/pressure.py, PARTIALS)
+    cg_bytes, cg_nodes = 80, 9
+    # 2S + 2S half sweeps (the first from zero: no x read), residual (x, b, 3 beta -> r) 24,
+    # restriction (r) 4, prolongation (x r/w) 8
+    level_bytes = 4 * sweeps * sweep_bytes - 4 + 24 + 4 + 8
+    level_nodes = 4 * sweeps + 3
+    outside = solver._own_kernel_levels  # levels with their own kernels; then the block or the one-thread coarsest solve
+    if block_levels:
+        block_bytes = solver.block_loaded_bytes + 4 * cells[outside]  # load; the top level's x back
+        mg_bytes = cg_bytes * cells[0] + level_bytes * sum(cells[:outside]) + block_bytes
     else:
-        # CG without dot_rz (r.z comes with the finest level's last red sweep)
-        cg_bytes, cg_nodes = (72, 8) if solver._fused_dot else (80, 9)
-        # from-zero pair (b, 3 beta -> x) 20, 2(S-1) + 2(S-1) half sweeps, residual 24, restriction 4,
-        # prolonged black (x, b, 3 beta, x_coarse / 8 -> x) 25, red 24 (with r.z on the finest: no extra bytes)
-        level_bytes = 20 + 4 * (sweeps - 1) * sweep_bytes + 24 + 4 + 25 + sweep_bytes
-        level_nodes = 4 * sweeps + 1
-        outside = solver._own_kernel_levels  # then one node for the block
         mg_bytes = cg_bytes * cells[0] + level_bytes * sum(cells[: len(shapes) - 1])
     nodes = cg_nodes + level_nodes * outside + 1
     return dict(
@@ -245,7 +235,7 @@ def multigrid_layout_cost(grid: FluidGrid, options: PressureOptions | None = Non
         level_shapes=[list(s) for s in shapes],
         levels_in_block=block_levels,
         block_phases=block_phases,
-        block_lanes_cuda=(options.coarse_block_lanes or (mgk.SHARED_BLOCK_LANES if layout == "shared" else mgk.COARSE_BLOCK_MAX_LANES)) if block_levels else 0,
+        block_lanes_cuda=(options.coarse_block_lanes or mgk.SHARED_BLOCK_LANES) if block_levels else 0,
         block_shared_bytes=solver.block_shared_bytes,
         block_global_bytes=block_bytes,
         mg_graph_nodes_per_iteration=nodes,
@@ -303,7 +293,7 @@ def floor_estimate(grid: FluidGrid) -> dict:
     )
 
 
-FLOOR_LAYOUTS = ("separate", "shared", "fused")
+FLOOR_LAYOUTS = ("separate", "shared")
 """The layouts floor_estimate counts, V(1,1) under "multigrid" and V(2,2) under "multigrid_v22"."""
 
 
@@ -326,22 +316,17 @@ def bench_floor(args):
 
 def multigrid_variants(layout: str) -> list[dict]:
     """MG-PCG option sets timed by ``solves`` (``profile`` takes the first two): for "separate" the
-    separate layout's V(1,1), the shared layout's V(1,1) and V(2,2), the separate V(2,2); for "fused"
-    the fused variants (V(1,1), V(2,2), the block from the 38 x 38 x 10 level, a 256-thread block,
-    no block); for "shared" the shared V(1,1) and V(2,2) and its V(2,2) with 256 and 512 threads in
-    the block (the default is 384: kernels/multigrid.py SHARED_BLOCK_LANES); "both": all but the
-    shared block sizes."""
+    separate layout's V(1,1), the shared layout's V(1,1) and V(2,2), the separate V(2,2); for "shared"
+    the shared V(1,1) and V(2,2) and its V(2,2) with 256 and 512 threads in the block (the default
+    is 384: kernels/multigrid.py SHARED_BLOCK_LANES); "both": all of them."""
     variants = []
     if layout in ("both", "separate"):
         variants += [dict(multigrid_layout="separate"), dict(multigrid_layout="shared"), dict(multigrid_layout="shared", smoothing_sweeps=2),
                      dict(multigrid_layout="separate", smoothing_sweeps=2)]
-    if layout in ("both", "fused"):
-        variants += [dict(multigrid_layout="fused"), dict(multigrid_layout="fused", smoothing_sweeps=2),
-                     dict(multigrid_layout="fused", coarse_block_cells=16384), dict(multigrid_layout="fused", coarse_block_lanes=256),
-                     dict(multigrid_layout="fused", coarse_block_cells=0)]
     if layout == "shared":
-        variants += [dict(multigrid_layout="shared"), dict(multigrid_layout="shared", smoothing_sweeps=2),
-                     dict(multigrid_layout="shared", smoothing_sweeps=2, coarse_block_lanes=256),
+        variants += [dict(multigrid_layout="shared"), dict(multigrid_layout="shared", smoothing_sweeps=2)]
+    if layout in ("both", "shared"):
+        variants += [dict(multigrid_layout="shared", smoothing_sweeps=2, coarse_block_lanes=256),
                      dict(multigrid_layout="shared", smoothing_sweeps=2, coarse_block_lanes=512)]
     return variants
 
@@ -452,16 +437,108 @@ def bench_profile(args):
                   kernels={k: [c, round(ms, 4)] for k, (c, ms) in sorted(kernels.items(), key=lambda kv: -kv[1][1])}), args.out)
 
 
+def graph_us(device, fn, repeats: int = 50, replays: int = 10) -> float:
+    """us per call of ``fn`` (its launches) inside a captured graph of ``repeats`` calls, replayed
+    ``replays`` times; on the CPU the eager time of a call (after a first one that compiles)."""
+    if device.is_cuda:
+        with wp.ScopedCapture(device) as cap:
+            for _ in range(repeats):
+                fn()
+        wp.capture_launch(cap.graph)
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        for _ in range(replays):
+            wp.capture_launch(cap.graph)
+        wp.synchronize_device(device)
+        return 1e6 * (time.perf_counter() - t0) / (replays * repeats)
+    fn()
+    t0 = time.perf_counter()
+    fn()
+    return 1e6 * (time.perf_counter() - t0)
+
+
+@wp.kernel
+def _empty(a: wp.array(dtype=wp.float32)):
+    _ = wp.tid()
+
+
+def bench_anatomy(args):
+    """In-graph time of each kernel of one MG-PCG iteration, per level (the same launch repeated in
+    a captured graph, so each includes its node's cost), beside an empty kernel of the same launch
+    size; then the V-cycle, the coarse end and one whole iteration (V-cycle + CG), so the sum of the
+    parts can be set against the whole. The seed problem's density, random b and x on every level."""
+    from warp_tumbler.kernels import pressure as pk
+
+    device = wp.get_device(args.device)
+    grid = seed_grid(args.cells_across_width)
+    rho = wp.array(bed_density(grid), dtype=wp.float32, device=device)
+    rng = np.random.default_rng(0)
+    for options in [dict(multigrid_layout="separate", smoothing_sweeps=s) for s in (1, 2)] + [dict(multigrid_layout="shared", smoothing_sweeps=s) for s in (1, 2)]:
+        solver = PressureSolver(grid, options=PressureOptions(**options), device=device)
+        solver.set_density(rho)
+        for level in solver._levels:
+            level.b.assign(rng.standard_normal(level.shape).astype(np.float32))
+            level.x.assign(rng.standard_normal(level.shape).astype(np.float32))
+        solver.rhs.assign(rng.standard_normal(grid.shape).astype(np.float32))
+        solver._solution = wp.zeros(grid.cell_count, dtype=wp.float64, device=device)
+        rows = {}
+        if options == dict(multigrid_layout="separate", smoothing_sweeps=1):  # per level: the same for every layout
+            levels = solver._levels
+            for index, level in enumerate(levels):
+                pairs = math.prod(level.shape[:2]) * ((level.shape[2] + 1) // 2)
+                row = dict(empty=graph_us(device, lambda: wp.launch(_empty, dim=pairs, inputs=[level.flat_x], device=device)),
+                           half_sweep=graph_us(device, lambda: solver._smooth(level, 0, False)),
+                           half_sweep_from_zero=graph_us(device, lambda: solver._smooth(level, 0, True)))
+                if index + 1 < len(levels):
+                    coarse = levels[index + 1]
+                    row["residual_after_black"] = graph_us(device, lambda: wp.launch(
+                        mgk.residual_after_black, dim=pairs, inputs=[level.n, *level.flat_beta, level.flat_b, level.flat_x, level.flat_r], device=device))
+                    row["restrict_residual"] = graph_us(device, lambda: wp.launch(
+                        mgk.restrict_residual, dim=math.prod(coarse.shape), inputs=[int(index == 0), solver._scalars, level.n, coarse.n, level.flat_r, coarse.flat_b],
+                        device=device))
+                    row["prolong_add"] = graph_us(device, lambda: wp.launch(
+                        mgk.prolong_add, dim=math.prod(level.shape), inputs=[level.n, coarse.n, coarse.flat_x, level.flat_x], device=device))
+                else:
+                    row["solve_coarsest"] = graph_us(device, solver._coarse_end)
+                rows[f"level {index} {level.shape}"] = {k: round(v, 2) for k, v in row.items()}
+            n, r, p, q, z = solver._n, solver._flat_r, solver._flat_p, solver._flat_q, solver._flat_z
+            beta, dev = solver._flat_beta, device
+            scalars = np.zeros(pk.SCALAR_COUNT)
+            scalars[[pk.S_RR, pk.S_BB]] = 1.0  # replace_residual returns at once: the recursive residual has not converged
+            solver._scalars.assign(scalars)
+            cg = dict(
+                replace_residual_idle=graph_us(device, lambda: solver._reduce(
+                    pk.replace_residual, [solver._n, 0, 0.0, *solver._flat_beta, solver._flat_rhs, solver._solution, None, solver._scalars, solver._partials,
+                                          solver._flat_r])),
+                dot_rz=graph_us(dev, lambda: solver._reduce(pk.dot_rz, [n, r, z, solver._partials])),
+                sum_partials=graph_us(dev, lambda: solver._finish(pk.S_RZ)),
+                update_direction=graph_us(dev, lambda: wp.launch(pk.update_direction, dim=grid.cell_count, inputs=[0, r, z, None, solver._scalars, p], device=dev)),
+                apply_operator_dot=graph_us(dev, lambda: solver._reduce(pk.apply_operator_dot, [n, *beta, p, solver._partials, q])),
+                update_solution=graph_us(dev, lambda: solver._reduce(
+                    pk.update_solution, [n, 0, p, q, z, None, solver._scalars, solver._partials, solver._solution, r])),
+                replace_residual_full=graph_us(dev, lambda: solver._reduce(  # tolerance 1: it recomputes the true residual
+                    pk.replace_residual, [n, 0, 1.0, *beta, solver._flat_rhs, solver._solution, None, solver._scalars, solver._partials, r])),
+                iterate_scalars=graph_us(dev, lambda: solver._one_block(
+                    pk.iterate_scalars, [n, 0.0, 10**9, solver._partials, solver._scalars, solver._counters, solver._keep_going])),
+            )
+            rows["cg"] = {k: round(v, 2) for k, v in cg.items()}
+        rows["coarse end (block or coarsest solve)"] = round(graph_us(device, solver._coarse_end, repeats=20), 2)
+        rows["vcycle"] = round(graph_us(device, solver._vcycle, repeats=10), 2)
+        rows["iteration"] = round(graph_us(device, solver._iteration, repeats=10), 2)
+        print(f"# anatomy {layout_label(options)} [us in a graph]: " + json.dumps(rows), flush=True)
+        emit(dict(bench="pressure_anatomy", device=f"{device} ({device.name})", grid=list(grid.shape), options=options, us=rows), args.out)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=("solves", "sweep", "profile", "floor"))
+    parser.add_argument("what", choices=("solves", "sweep", "profile", "floor", "anatomy"))
     parser.add_argument("--device", default=None)
     parser.add_argument("--cells-across-width", type=int, default=37, help="nz; 37 gives the seed's 152 x 152 x 37 (d/h = 10.1)")
     parser.add_argument("--tolerance", type=float, default=1e-6)
     parser.add_argument("--problem", default="running", choices=("first step", "running"))
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--out", default=None)
-    parser.add_argument("--layout", default="both", choices=("both", "fused", "separate", "shared"), help="multigrid launch layout(s) to time (multigrid_variants)")
+    parser.add_argument("--layout", default="both", choices=("both", "separate", "shared"), help="multigrid launch layout(s) to time (multigrid_variants)")
     parser.add_argument("--no-jacobi", action="store_true", help="skip Jacobi-PCG (solves, profile)")
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_ERROR  # no banner or per-module compile lines
@@ -474,6 +551,8 @@ def main(argv=None):
         bench_solves(args)
     elif args.what == "profile":
         bench_profile(args)
+    elif args.what == "anatomy":
+        bench_anatomy(args)
     else:
         bench_sweep(args)
 

@@ -19,36 +19,28 @@ palindromic red-black-...-red sequence, in one thread), the V-cycle is a symmetr
 valid CG preconditioner. Every level solves for a correction from zero, so the first red sweep is fused
 with zeroing ("from_zero").
 
-Three launch layouts of the same V-cycle (PressureOptions.multigrid_layout; docs/BENCHMARKS.md, liquid
+Two launch layouts of the same V-cycle (PressureOptions.multigrid_layout; docs/BENCHMARKS.md, liquid
 solver, for the node and byte counts):
 
 - "separate": one kernel per half sweep, residual, restriction and prolongation on every level and a
-  one-thread coarsest solve (7 graph nodes per level).
-- "fused": the same arithmetic in fewer launches, from the same @wp.func pieces. (a) The two half
-  sweeps from zero are one kernel: a black cell's red neighbours are b / diag, computed on the fly
-  (``NB_FROM_ZERO``). (b) Prolongation and the first post-smoothing half sweep are one kernel: after
-  P x_coarse is added, the black sweep overwrites every black cell from its red neighbours, so only
-  the red cells' prolonged values are ever read, and they are formed on the fly (``NB_PROLONGED``);
-  the next red sweep overwrites the red cells. (c) The finest level's last red sweep reduces
-  CG's r.z (``smooth_red_black_dot``). (d) The coarse end of the hierarchy (levels of a few thousand
-  cells, launch-bound) runs as one block of threads (``coarse_vcycle``), its phases separated by
-  block barriers instead of graph nodes. Each cell value is computed by the same operations in the
-  same order as in "separate", so on the CPU both layouts give the same bits. Measured slower than
-  "separate" on the H100 and H200: (a)-(c) cost more in the kernels than they save, and each phase
-  of (d) is a global-memory round trip on one SM, as dear as the graph node it replaces.
+  one-thread coarsest solve (7 graph nodes per level with V(1,1)).
 - "shared": the separate kernels above the block, and the coarse end as one block whose level data
   (the three beta, b, x and r of every level) live in shared memory for the whole block V-cycle
   (``shared_coarse_vcycle``): the coefficients and the top level's b are loaded once
-  per call, the top level's x is written back at the end, and in between a phase is a few
-  shared-memory accesses per cell and a barrier. The block runs the same ``block_vcycle`` as (d),
-  on the same cell functions, so on the CPU this layout too gives the separate layout's bits.
+  per call, the top level's x is written back at the end, and in between a pass is a few
+  shared-memory accesses per cell and a barrier. The block runs the separate kernels' passes on the
+  same cell functions, so on the CPU both layouts give the same bits.
+
+A third layout, "fused" (sessions 2-9: on-the-fly b / diag and prolongation inside the sweeps, and
+the coarse end as one block in global memory), was slower than "separate" on the H100 and H200
+(docs/BENCHMARKS.md, runs 3 and 4) and was removed in session 10.
 """
 
 import math
 
 import warp as wp
 
-from .pressure import S_MEAN_R, S_RZ, apply_poisson, block_sum, cell_of
+from .pressure import S_MEAN_R, Flat, Stencil, apply_poisson, cell_of, diagonal, stencil
 
 wp.set_module_options({"enable_backward": False})
 
@@ -96,156 +88,103 @@ def coarsen_coefficients(
         coarse_z[I, J, K] = s / 16.0
 
 
-# how a Gauss-Seidel update reads its neighbours' values
-NB_STORED = wp.constant(0)  # x[nb] as stored
-NB_FROM_ZERO = wp.constant(1)  # what a red half sweep from zero gives nb: b[nb] / diag[nb]
-NB_PROLONGED = wp.constant(2)  # x[nb] + (P x_coarse)[nb]: the prolongation not yet added to x
-
-# what a smoothing phase does to the cells it visits (smooth_cell)
-PHASE_HALF_SWEEP = wp.constant(0)  # cells of ``color`` from stored neighbours (with from_zero: the first, zeroing one)
-PHASE_FROM_ZERO_PAIR = wp.constant(1)  # red then black half sweep from zero, in one pass
-PHASE_PROLONGED_BLACK = wp.constant(2)  # x += P x_coarse, then the black half sweep, in one pass (red cells untouched)
+# Every cell function below indexes flat (C-order) arrays through pressure.Stencil: one base index
+# and constant offsets (docs/BENCHMARKS.md, session 10: 2x faster sweeps and 2.8x faster restriction
+# on the H100 than 3D indexing, the same bits). A smoothing or residual kernel runs one thread per
+# pair of cells k = 2 kh, 2 kh + 1 of a column, one of each colour: a half sweep updates only its
+# own colour's cell of the pair (``colour_cell``).
 
 
 @wp.func
-def diagonal(beta_x: Array3, beta_y: Array3, beta_z: Array3, i: int, j: int, k: int) -> float:
-    """sum_f beta_f over the six faces of cell (i, j, k) (the order gauss_seidel_value sums them in)."""
-    return beta_x[i, j, k] + beta_x[i + 1, j, k] + beta_y[i, j, k] + beta_y[i, j + 1, k] + beta_z[i, j, k] + beta_z[i, j, k + 1]
-
-
-@wp.func
-def from_zero_value(beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, i: int, j: int, k: int) -> float:
+def from_zero_value(beta_x: Flat, beta_y: Flat, beta_z: Flat, b: Flat, s: Stencil) -> float:
     """b_c / diag_c: a Gauss-Seidel update whose neighbours are all 0 (0 for a cell without open faces)."""
-    d = diagonal(beta_x, beta_y, beta_z, i, j, k)
+    d = diagonal(beta_x, beta_y, beta_z, s)
     value = float(0.0)
     if d > 0.0:
-        value = b[i, j, k] / d
+        value = b[s.cell] / d
     return value
 
 
 @wp.func
-def neighbour_value(
-    neighbours: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x_coarse: Array3, x: Array3, i: int, j: int, k: int
-) -> float:
-    """x at cell (i, j, k) as a neighbour's update reads it (NB_* above)."""
-    if neighbours == NB_FROM_ZERO:
-        return from_zero_value(beta_x, beta_y, beta_z, b, i, j, k)
-    value = x[i, j, k]
-    if neighbours == NB_PROLONGED:
-        value = value + prolongation(x_coarse, i, j, k)
-    return value
-
-
-@wp.func
-def gauss_seidel_value(
-    neighbours: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x_coarse: Array3, x: Array3, i: int, j: int, k: int
-) -> float:
-    """x_c = (b_c + sum_f beta_f x_nb(f)) / sum_f beta_f, the neighbours read as ``neighbours`` says
-    (0 for a cell without open faces). Wall faces have beta = 0: the clamped index there reads a
-    finite value that is multiplied by 0. Every layout and phase
-    evaluates it with the same operations in the same order, so they round alike."""
-    nx = x.shape[0]
-    ny = x.shape[1]
-    nz = x.shape[2]
-    bw = beta_x[i, j, k]
-    be = beta_x[i + 1, j, k]
-    bs = beta_y[i, j, k]
-    bn = beta_y[i, j + 1, k]
-    bb = beta_z[i, j, k]
-    bt = beta_z[i, j, k + 1]
-    s = (
-        bw * neighbour_value(neighbours, beta_x, beta_y, beta_z, b, x_coarse, x, wp.max(i - 1, 0), j, k)
-        + be * neighbour_value(neighbours, beta_x, beta_y, beta_z, b, x_coarse, x, wp.min(i + 1, nx - 1), j, k)
-        + bs * neighbour_value(neighbours, beta_x, beta_y, beta_z, b, x_coarse, x, i, wp.max(j - 1, 0), k)
-        + bn * neighbour_value(neighbours, beta_x, beta_y, beta_z, b, x_coarse, x, i, wp.min(j + 1, ny - 1), k)
-        + bb * neighbour_value(neighbours, beta_x, beta_y, beta_z, b, x_coarse, x, i, j, wp.max(k - 1, 0))
-        + bt * neighbour_value(neighbours, beta_x, beta_y, beta_z, b, x_coarse, x, i, j, wp.min(k + 1, nz - 1))
-    )
+def gauss_seidel_value(beta_x: Flat, beta_y: Flat, beta_z: Flat, b: Flat, x: Flat, s: Stencil) -> float:
+    """x_c = (b_c + sum_f beta_f x_nb(f)) / sum_f beta_f (0 for a cell without open faces). Wall faces
+    have beta = 0, so the clamped neighbour read there is multiplied by 0 (pressure.Stencil)."""
+    bw = beta_x[s.x_low]
+    be = beta_x[s.x_high]
+    bs = beta_y[s.y_low]
+    bn = beta_y[s.y_high]
+    bb = beta_z[s.z_low]
+    bt = beta_z[s.z_high]
+    total = bw * x[s.west] + be * x[s.east] + bs * x[s.south] + bn * x[s.north] + bb * x[s.bottom] + bt * x[s.top]
     d = bw + be + bs + bn + bb + bt
     value = float(0.0)
     if d > 0.0:
-        value = (b[i, j, k] + s) / d
+        value = (b[s.cell] + total) / d
     return value
 
 
 @wp.func
-def smooth_cell(
-    phase: int, color: int, from_zero: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x_coarse: Array3, x: Array3, i: int, j: int, k: int
-):
-    """One smoothing phase (PHASE_* above) at cell (i, j, k). Red = even i + j + k. A phase writes
-    only cells whose new value reads cells it does not write, so cells may go in any order."""
-    red = (i + j + k) % 2 == 0
-    if phase == PHASE_FROM_ZERO_PAIR:
-        if red:
-            x[i, j, k] = from_zero_value(beta_x, beta_y, beta_z, b, i, j, k)
-        else:
-            x[i, j, k] = gauss_seidel_value(NB_FROM_ZERO, beta_x, beta_y, beta_z, b, x_coarse, x, i, j, k)
-    elif phase == PHASE_PROLONGED_BLACK:
-        if not red:
-            x[i, j, k] = gauss_seidel_value(NB_PROLONGED, beta_x, beta_y, beta_z, b, x_coarse, x, i, j, k)
-    elif (i + j + k) % 2 == color:
-        if from_zero != 0:
-            x[i, j, k] = from_zero_value(beta_x, beta_y, beta_z, b, i, j, k)
-        else:
-            x[i, j, k] = gauss_seidel_value(NB_STORED, beta_x, beta_y, beta_z, b, x_coarse, x, i, j, k)
-    elif from_zero != 0:
-        x[i, j, k] = 0.0
-
-
-def make_smooth(phase: int):
-    """A smoothing kernel for one PHASE_* (wp.static: each phase compiles only its own branch).
-    Launched over (nx, ny, ceil(nz/2)): each thread owns cells k = 2 kh and 2 kh + 1, one of each
-    colour. ``x_coarse`` is read by PHASE_PROLONGED_BLACK only (pass any array otherwise)."""
-
-    @wp.kernel(enable_backward=False, module="unique")
-    def smooth(color: int, from_zero: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x_coarse: Array3, x: Array3):
-        i, j, kh = wp.tid()
-        for s in range(2):
-            k = 2 * kh + s
-            if k < x.shape[2]:
-                smooth_cell(wp.static(phase), color, from_zero, beta_x, beta_y, beta_z, b, x_coarse, x, i, j, k)
-
-    return smooth
-
-
-smooth_red_black = make_smooth(PHASE_HALF_SWEEP)
-"""One Gauss-Seidel half sweep of ``color`` (with ``from_zero``: the first, the other colour zeroed)."""
-smooth_from_zero_pair = make_smooth(PHASE_FROM_ZERO_PAIR)
-"""Both half sweeps from zero (red, black) of pre-smoothing: one pass instead of two."""
-smooth_prolonged_black = make_smooth(PHASE_PROLONGED_BLACK)
-"""x += P x_coarse and the black half sweep of post-smoothing: one pass instead of two."""
-
-
-@wp.kernel
-def smooth_red_black_dot(
-    stride: int, n: wp.vec3i, color: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x: Array3, partials: wp.array2d(dtype=wp.float64)
-):
-    """The finest level's last half sweep (b = CG's r, x = z) and partials[S_RZ, block] = the
-    block's r.z in the same pass (pressure.py, PARTIALS): a thread reads z at a cell of the other
-    colour (final already) or at the cell it has just updated. Launched tiled with a grid stride over
-    the cells (the order of pressure.dot_rz)."""
-    block, lane = wp.tid()
-    value = wp.float64(0.0)
-    for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
-        c = cell_of(index, n)
-        smooth_cell(PHASE_HALF_SWEEP, color, 0, beta_x, beta_y, beta_z, b, x, x, c[0], c[1], c[2])
-        value += wp.float64(b[c[0], c[1], c[2]]) * wp.float64(x[c[0], c[1], c[2]])
-    total = block_sum(value)
-    if lane == 0:
-        partials[S_RZ, block] = total
+def pair_count(n: wp.vec3i) -> int:
+    """Threads of a smoothing or residual pass over an ``n`` grid: one per pair of cells along k."""
+    return n[0] * n[1] * ((n[2] + 1) // 2)
 
 
 @wp.func
-def residual_value(beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x: Array3, i: int, j: int, k: int) -> float:
-    """(b - A x) at cell (i, j, k)."""
-    return b[i, j, k] - float(apply_poisson(x, beta_x, beta_y, beta_z, i, j, k))
+def colour_cell(pair: int, n: wp.vec3i, colour: int) -> wp.vec4i:
+    """(i, j, k, k_other) of pair ``pair``: k its cell of ``colour`` (red = even i + j + k), k_other
+    the other one; either may be nz (no cell) in the last pair of an odd nz."""
+    half = (n[2] + 1) // 2
+    column = pair // half
+    kh = pair - column * half
+    i = column // n[1]
+    j = column - i * n[1]
+    offset = (i + j + colour) % 2
+    return wp.vec4i(i, j, 2 * kh + offset, 2 * kh + 1 - offset)
+
+
+@wp.func
+def half_sweep_pair(n: wp.vec3i, colour: int, from_zero: int, beta_x: Flat, beta_y: Flat, beta_z: Flat, b: Flat, x: Flat, pair: int):
+    """The Gauss-Seidel half sweep of ``colour`` at one pair: its cell of that colour updated from
+    its neighbours (of the other colour, which nobody writes in this pass, so pairs go in any order);
+    with ``from_zero``, the first half sweep of a level that starts from x = 0: b / diag, and the
+    other cell zeroed."""
+    c = colour_cell(pair, n, colour)
+    if from_zero != 0 and c[3] < n[2]:
+        x[(c[0] * n[1] + c[1]) * n[2] + c[3]] = 0.0
+    if c[2] < n[2]:
+        s = stencil(n, c[0], c[1], c[2])
+        if from_zero != 0:
+            x[s.cell] = from_zero_value(beta_x, beta_y, beta_z, b, s)
+        else:
+            x[s.cell] = gauss_seidel_value(beta_x, beta_y, beta_z, b, x, s)
+
+
+@wp.func
+def residual_pair(n: wp.vec3i, beta_x: Flat, beta_y: Flat, beta_z: Flat, b: Flat, x: Flat, r: Flat, pair: int):
+    """r = b - A x at one pair, for x just out of a black half sweep: the red cell's residual in
+    full, the black cell's 0. A black cell was just solved exactly from its (red) neighbours, so its
+    residual is 0 in exact arithmetic (float32 round-off otherwise): writing 0 keeps the V-cycle the
+    same linear operator and halves the pass (11.8 to 7.5 us on the seed grid, H100). A cell without
+    open faces would keep b there; the hierarchy has none (the coarsest level is 2 x 2 x 1)."""
+    c = colour_cell(pair, n, 0)
+    if c[3] < n[2]:
+        r[(c[0] * n[1] + c[1]) * n[2] + c[3]] = 0.0
+    if c[2] < n[2]:
+        s = stencil(n, c[0], c[1], c[2])
+        r[s.cell] = b[s.cell] - float(apply_poisson(x, beta_x, beta_y, beta_z, s))
 
 
 @wp.kernel
-def residual(beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x: Array3, r: Array3):
-    """r = b - A x."""
-    i, j, k = wp.tid()
-    r[i, j, k] = residual_value(beta_x, beta_y, beta_z, b, x, i, j, k)
+def smooth_red_black(n: wp.vec3i, colour: int, from_zero: int, beta_x: Flat, beta_y: Flat, beta_z: Flat, b: Flat, x: Flat):
+    """One Gauss-Seidel half sweep of ``colour`` (with ``from_zero``: the first, the other colour
+    zeroed). Launched over pair_count(n)."""
+    half_sweep_pair(n, colour, from_zero, beta_x, beta_y, beta_z, b, x, wp.tid())
+
+
+@wp.kernel
+def residual_after_black(n: wp.vec3i, beta_x: Flat, beta_y: Flat, beta_z: Flat, b: Flat, x: Flat, r: Flat):
+    """r = b - A x after a black half sweep (residual_pair). Launched over pair_count(n)."""
+    residual_pair(n, beta_x, beta_y, beta_z, b, x, r, wp.tid())
 
 
 @wp.func
@@ -281,109 +220,107 @@ def restriction_weights(coarse: int, fine_count: int, coarse_count: int) -> wp.v
 
 
 @wp.func
-def restriction(r_fine: Array3, mean: float, coarse_shape: wp.vec3i, I: int, J: int, K: int) -> float:
+def restriction(r_fine: Flat, fine_shape: wp.vec3i, mean: float, coarse_shape: wp.vec3i, I: int, J: int, K: int) -> float:
     """(R (r_fine - mean)) at coarse cell (I, J, K), R = P^T / 8: a 4x4x4 gather over fine cells
-    2I-1 .. 2I+2."""
-    wi = restriction_weights(I, r_fine.shape[0], coarse_shape[0])
-    wj = restriction_weights(J, r_fine.shape[1], coarse_shape[1])
-    wk = restriction_weights(K, r_fine.shape[2], coarse_shape[2])
+    2I-1 .. 2I+2. Taps outside the array have weight 0 and read a clamped (finite) cell, so the loop
+    has no branch (2.8x faster on the H100 than skipping them, the same bits)."""
+    wi = restriction_weights(I, fine_shape[0], coarse_shape[0])
+    wj = restriction_weights(J, fine_shape[1], coarse_shape[1])
+    wk = restriction_weights(K, fine_shape[2], coarse_shape[2])
+    plane = fine_shape[1] * fine_shape[2]
     s = float(0.0)
     for a in range(4):
-        if wi[a] > 0.0:
-            for b in range(4):
-                if wj[b] > 0.0:
-                    for c in range(4):
-                        if wk[c] > 0.0:
-                            s += wi[a] * wj[b] * wk[c] * (r_fine[2 * I - 1 + a, 2 * J - 1 + b, 2 * K - 1 + c] - mean)
+        row_i = wp.clamp(2 * I - 1 + a, 0, fine_shape[0] - 1) * plane
+        for b in range(4):
+            row_j = row_i + wp.clamp(2 * J - 1 + b, 0, fine_shape[1] - 1) * fine_shape[2]
+            for c in range(4):
+                s += wi[a] * wj[b] * wk[c] * (r_fine[row_j + wp.clamp(2 * K - 1 + c, 0, fine_shape[2] - 1)] - mean)
     return 0.125 * s
 
 
 @wp.kernel
-def restrict_residual(remove_mean: int, scalars: wp.array(dtype=wp.float64), r_fine: Array3, b_coarse: Array3):
+def restrict_residual(remove_mean: int, scalars: wp.array(dtype=wp.float64), fine_shape: wp.vec3i, coarse_shape: wp.vec3i, r_fine: Flat, b_coarse: Flat):
     """b_coarse = R (r_fine - m). On the finest level (``remove_mean``) m is the mean of CG's
     residual (float32 round-off: the exact residual has mean 0), so every coarse level gets a
     consistent right-hand side; otherwise the sweeps would amplify the mean by up to 4^levels into
-    z's constant mode and spoil r.z."""
-    I, J, K = wp.tid()
+    z's constant mode and spoil r.z. Launched over the coarse cells."""
+    index = wp.tid()
     m = float(0.0)
     if remove_mean != 0:
         m = float(scalars[S_MEAN_R])
-    b_coarse[I, J, K] = restriction(r_fine, m, wp.vec3i(b_coarse.shape[0], b_coarse.shape[1], b_coarse.shape[2]), I, J, K)
+    c = cell_of(index, coarse_shape)
+    b_coarse[index] = restriction(r_fine, fine_shape, m, coarse_shape, c[0], c[1], c[2])
 
 
 @wp.func
-def prolongation(x_coarse: Array3, i: int, j: int, k: int) -> float:
+def prolongation(x_coarse: Flat, coarse_shape: wp.vec3i, i: int, j: int, k: int) -> float:
     """(P x_coarse) at fine cell (i, j, k): trilinear over 8 coarse neighbours."""
-    ci = coarse_pair(i, x_coarse.shape[0])
-    cj = coarse_pair(j, x_coarse.shape[1])
-    ck = coarse_pair(k, x_coarse.shape[2])
+    ci = coarse_pair(i, coarse_shape[0])
+    cj = coarse_pair(j, coarse_shape[1])
+    ck = coarse_pair(k, coarse_shape[2])
     weights = wp.vec2(0.75, 0.25)
     s = float(0.0)
     for a in range(2):
         for b in range(2):
             for c in range(2):
-                s += weights[a] * weights[b] * weights[c] * x_coarse[ci[a], cj[b], ck[c]]
+                s += weights[a] * weights[b] * weights[c] * x_coarse[(ci[a] * coarse_shape[1] + cj[b]) * coarse_shape[2] + ck[c]]
     return s
 
 
+@wp.func
+def prolong_add_cell(fine_shape: wp.vec3i, coarse_shape: wp.vec3i, x_coarse: Flat, x_fine: Flat, index: int):
+    """x_fine += P x_coarse at the fine cell of linear index ``index``."""
+    c = cell_of(index, fine_shape)
+    x_fine[index] = x_fine[index] + prolongation(x_coarse, coarse_shape, c[0], c[1], c[2])
+
+
 @wp.kernel
-def prolong_add(x_coarse: Array3, x_fine: Array3):
-    """x_fine += P x_coarse (trilinear, 8 coarse neighbours)."""
-    i, j, k = wp.tid()
-    x_fine[i, j, k] = x_fine[i, j, k] + prolongation(x_coarse, i, j, k)
+def prolong_add(fine_shape: wp.vec3i, coarse_shape: wp.vec3i, x_coarse: Flat, x_fine: Flat):
+    """x_fine += P x_coarse (trilinear, 8 coarse neighbours). Launched over the fine cells."""
+    prolong_add_cell(fine_shape, coarse_shape, x_coarse, x_fine, wp.tid())
 
 
 @wp.func
-def remove_mean(a: Array3):
+def remove_mean(a: Flat):
     """a -= mean(a), serially (one thread; the coarsest level is a few cells)."""
     total = float(0.0)
     for i in range(a.shape[0]):
-        for j in range(a.shape[1]):
-            for k in range(a.shape[2]):
-                total += a[i, j, k]
-    mean = total / float(a.shape[0] * a.shape[1] * a.shape[2])
+        total += a[i]
+    mean = total / float(a.shape[0])
     for i in range(a.shape[0]):
-        for j in range(a.shape[1]):
-            for k in range(a.shape[2]):
-                a[i, j, k] = a[i, j, k] - mean
-
-
-@wp.func
-def half_sweep_serial(color: int, from_zero: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x: Array3):
-    """smooth_red_black over the whole (tiny) array in one thread."""
-    for i in range(x.shape[0]):
-        for j in range(x.shape[1]):
-            for k in range(x.shape[2]):
-                smooth_cell(PHASE_HALF_SWEEP, color, from_zero, beta_x, beta_y, beta_z, b, x, x, i, j, k)
+        a[i] = a[i] - mean
 
 
 @wp.kernel
-def solve_coarsest(pairs: int, beta_x: Array3, beta_y: Array3, beta_z: Array3, b: Array3, x: Array3):
+def solve_coarsest(n: wp.vec3i, pairs: int, beta_x: Flat, beta_y: Flat, beta_z: Flat, b: Flat, x: Flat):
     """One thread, the whole coarsest solve as one graph node (as separate launches it was
     2 pairs + 3 nodes, and a small node costs ~2.4 us inside a graph on the H100): x = Pi G Pi b with Pi the projection off the constants and G the palindromic
     red-black sequence red (from zero), then ``pairs`` x (black, red). Pi on both sides makes the
     solve consistent, so float32 round-off in the mean of r is not amplified (the coarsest diagonal
     is 4^-L times the fine one), and keeps it symmetric."""
     remove_mean(b)
-    half_sweep_serial(0, 1, beta_x, beta_y, beta_z, b, x)
+    count = pair_count(n)
+    for p in range(count):
+        half_sweep_pair(n, 0, 1, beta_x, beta_y, beta_z, b, x, p)
     for _ in range(pairs):
-        half_sweep_serial(1, 0, beta_x, beta_y, beta_z, b, x)
-        half_sweep_serial(0, 0, beta_x, beta_y, beta_z, b, x)
+        for p in range(count):
+            half_sweep_pair(n, 1, 0, beta_x, beta_y, beta_z, b, x, p)
+        for p in range(count):
+            half_sweep_pair(n, 0, 0, beta_x, beta_y, beta_z, b, x, p)
     remove_mean(x)
 
 
-# --- the coarse end of the hierarchy in one block (fused and shared layouts) ----------------------
+# --- the coarse end of the hierarchy in one block (shared layout) ---------------------------------
 #
 # The block's levels (levels[_block_start:] of fluid.PressureSolver) live in one packed float32
 # buffer, in the order coarse_end_packing gives: the three beta of every level and the top level's
-# b first (what the shared layout loads), then x, r and the lower levels' b (what the block computes
-# itself). Each level's arrays are wp.array views of that buffer, built in the kernel from its base
-# address and the level's offsets (``packed_level``): in global memory for "fused", in a shared
-# tile for "shared". So one V-cycle function (``block_vcycle``) and the same @wp.func cell pieces as
-# the separate kernels serve both, and in shared memory a thread reads and writes cells with plain
-# loads and stores (tile element writes, t[i] = v and tile_scatter_masked, carry a block barrier
-# each: warp/native/tile.h tile_element_assign, tile_scatter_masked); the phases are separated by
-# block_barrier as before.
+# b first (what the block loads), then x, r and the lower levels' b (what the block computes
+# itself). In the kernel the buffer is a shared tile, and each level's arrays are flat wp.array
+# views of it, built from its base address and the level's offsets (``packed_level``). So the
+# block's V-cycle (``block_vcycle``) runs the separate kernels' @wp.func pair and cell pieces on
+# them with plain loads and stores (tile element writes, t[i] = v and tile_scatter_masked, carry a
+# block barrier each: warp/native/tile.h tile_element_assign, tile_scatter_masked); the phases are
+# separated by block_barrier.
 
 PACK_GRANULE = 128
 """The packed buffer holds a multiple of this many float32, so coarse ends of nearly the same size
@@ -395,14 +332,14 @@ CPU_BLOCK_ARENA_BYTES = 256 * 1024
 
 @wp.struct
 class Level:
-    """One level's arrays for block_vcycle (``r`` is ``x`` on the coarsest level, where it is unused)."""
+    """One level's flat arrays for block_vcycle (``r`` is ``x`` on the coarsest level, where it is unused)."""
 
-    beta_x: Array3
-    beta_y: Array3
-    beta_z: Array3
-    b: Array3
-    x: Array3
-    r: Array3
+    beta_x: Flat
+    beta_y: Flat
+    beta_z: Flat
+    b: Flat
+    x: Flat
+    r: Flat
 
 
 @wp.struct
@@ -491,109 +428,106 @@ def shared_address(t: wp.tile(dtype=wp.float32, shape=tuple[int, ...])) -> wp.ui
 
 
 @wp.func
-def packed_array(base: wp.uint64, offset: int, nx: int, ny: int, nz: int) -> Array3:
-    """The (nx, ny, nz) float32 array at element ``offset`` of the packed buffer at ``base``."""
-    return wp.array(ptr=base + wp.uint64(4 * offset), shape=(nx, ny, nz), dtype=wp.float32)
+def packed_array(base: wp.uint64, offset: int, count: int) -> Flat:
+    """The ``count`` float32 at element ``offset`` of the packed buffer at ``base``."""
+    return wp.array(ptr=base + wp.uint64(4 * offset), shape=(count,), dtype=wp.float32)
 
 
 @wp.func
 def packed_level(base: wp.uint64, layout: LevelLayout) -> Level:
     """The views of one level's arrays in the packed buffer at ``base``."""
     n = layout.shape
+    cells = n[0] * n[1] * n[2]
     level = Level()
-    level.beta_x = packed_array(base, layout.beta_x, n[0] + 1, n[1], n[2])
-    level.beta_y = packed_array(base, layout.beta_y, n[0], n[1] + 1, n[2])
-    level.beta_z = packed_array(base, layout.beta_z, n[0], n[1], n[2] + 1)
-    level.b = packed_array(base, layout.b, n[0], n[1], n[2])
-    level.x = packed_array(base, layout.x, n[0], n[1], n[2])
-    level.r = packed_array(base, layout.r, n[0], n[1], n[2])
+    level.beta_x = packed_array(base, layout.beta_x, cells + n[1] * n[2])
+    level.beta_y = packed_array(base, layout.beta_y, cells + n[0] * n[2])
+    level.beta_z = packed_array(base, layout.beta_z, cells + n[0] * n[1])
+    level.b = packed_array(base, layout.b, cells)
+    level.x = packed_array(base, layout.x, cells)
+    level.r = packed_array(base, layout.r, cells)
     return level
 
 
 # The block phases below take a level's LevelLayout (9 integers) and build the views they use
-# themselves, so no array descriptors (~10 registers each) stay live from one phase to the next.
+# themselves, so no array descriptors stay live from one phase to the next. Each phase strides the
+# block's lanes over the pass's threads of the separate kernel (pairs, coarse or fine cells) and
+# ends with a barrier.
 
 
 @wp.func
-def block_smooth(phase: int, color: int, from_zero: int, base: wp.uint64, layout: LevelLayout, coarse_layout: LevelLayout, lane: int, lanes: int):
-    """smooth_cell over the level, the block's lanes striding over its cells; then a barrier.
-    ``coarse_layout``: the next coarser level (x_coarse of PHASE_PROLONGED_BLACK; any level otherwise)."""
+def block_half_sweep(colour: int, from_zero: int, base: wp.uint64, layout: LevelLayout, lane: int, lanes: int):
+    """smooth_red_black over the level."""
     level = packed_level(base, layout)
-    x_coarse = packed_level(base, coarse_layout).x
     n = layout.shape
-    for index in range(lane, n[0] * n[1] * n[2], lanes):
-        c = cell_of(index, n)
-        smooth_cell(phase, color, from_zero, level.beta_x, level.beta_y, level.beta_z, level.b, x_coarse, level.x, c[0], c[1], c[2])
+    for pair in range(lane, pair_count(n), lanes):
+        half_sweep_pair(n, colour, from_zero, level.beta_x, level.beta_y, level.beta_z, level.b, level.x, pair)
     block_barrier()
 
 
 @wp.func
 def block_residual_and_restrict(base: wp.uint64, layout: LevelLayout, coarse_layout: LevelLayout, lane: int, lanes: int):
-    """fine.r = fine.b - A fine.x; barrier; coarse.b = R fine.r; barrier."""
+    """residual_after_black on the level, then restrict_residual into the next coarser one's b."""
     fine = packed_level(base, layout)
     n = layout.shape
-    for index in range(lane, n[0] * n[1] * n[2], lanes):
-        c = cell_of(index, n)
-        fine.r[c[0], c[1], c[2]] = residual_value(fine.beta_x, fine.beta_y, fine.beta_z, fine.b, fine.x, c[0], c[1], c[2])
+    for pair in range(lane, pair_count(n), lanes):
+        residual_pair(n, fine.beta_x, fine.beta_y, fine.beta_z, fine.b, fine.x, fine.r, pair)
     block_barrier()
     b_coarse = packed_level(base, coarse_layout).b
     nc = coarse_layout.shape
     for index in range(lane, nc[0] * nc[1] * nc[2], lanes):
         c = cell_of(index, nc)
-        b_coarse[c[0], c[1], c[2]] = restriction(fine.r, 0.0, nc, c[0], c[1], c[2])
+        b_coarse[index] = restriction(fine.r, n, 0.0, nc, c[0], c[1], c[2])
+    block_barrier()
+
+
+@wp.func
+def block_prolong_add(base: wp.uint64, layout: LevelLayout, coarse_layout: LevelLayout, lane: int, lanes: int):
+    """prolong_add from the next coarser level."""
+    x_fine = packed_level(base, layout).x
+    x_coarse = packed_level(base, coarse_layout).x
+    n = layout.shape
+    for index in range(lane, n[0] * n[1] * n[2], lanes):
+        prolong_add_cell(n, coarse_layout.shape, x_coarse, x_fine, index)
     block_barrier()
 
 
 @wp.func
 def block_vcycle(base: wp.uint64, layouts: wp.array(dtype=LevelLayout), sweeps: int, coarsest_pairs: int, lane: int, lanes: int):
     """x of the top level = the V-cycle of the packed levels (``layouts``, top first) applied to its
-    b, by the block's lanes: the same phases as the separate kernels (pre-smoothing, residual,
-    restriction down; the projected coarsest solve; prolongation and post-smoothing up), each over
-    the level's cells with the lanes striding, separated by block barriers instead of graph nodes.
-    For the coarse end of the hierarchy, where every phase is a few thousand cells or fewer. The top
-    level is never the finest, so no mean is removed before restriction (restrict_residual does
-    that once, on the finest)."""
+    b, by the block's lanes: the separate kernels' passes in the same order (pre-smoothing, residual,
+    restriction down; the projected coarsest solve; prolongation and post-smoothing up), separated
+    by block barriers instead of graph nodes. For the coarse end of the hierarchy, where every pass
+    is a few thousand cells or fewer. The top level is never the finest, so no mean is removed
+    before restriction (restrict_residual does that once, on the finest)."""
     last = layouts.shape[0] - 1
     for l in range(last):
         fine = layouts[l]
-        block_smooth(PHASE_FROM_ZERO_PAIR, 0, 0, base, fine, fine, lane, lanes)
-        for _s in range(sweeps - 1):
-            block_smooth(PHASE_HALF_SWEEP, 0, 0, base, fine, fine, lane, lanes)
-            block_smooth(PHASE_HALF_SWEEP, 1, 0, base, fine, fine, lane, lanes)
+        for s in range(sweeps):
+            block_half_sweep(0, wp.where(s == 0, 1, 0), base, fine, lane, lanes)
+            block_half_sweep(1, 0, base, fine, lane, lanes)
         block_residual_and_restrict(base, fine, layouts[l + 1], lane, lanes)
     # coarsest: Pi G Pi b as in solve_coarsest, the half sweeps spread over the lanes
     coarsest = layouts[last]
     if lane == 0:
         remove_mean(packed_level(base, coarsest).b)
     block_barrier()
-    block_smooth(PHASE_HALF_SWEEP, 0, 1, base, coarsest, coarsest, lane, lanes)
+    block_half_sweep(0, 1, base, coarsest, lane, lanes)
     for _p in range(coarsest_pairs):
-        block_smooth(PHASE_HALF_SWEEP, 1, 0, base, coarsest, coarsest, lane, lanes)
-        block_smooth(PHASE_HALF_SWEEP, 0, 0, base, coarsest, coarsest, lane, lanes)
+        block_half_sweep(1, 0, base, coarsest, lane, lanes)
+        block_half_sweep(0, 0, base, coarsest, lane, lanes)
     if lane == 0:
         remove_mean(packed_level(base, coarsest).x)
     block_barrier()
     for step in range(last):
         fine = layouts[last - 1 - step]
-        block_smooth(PHASE_PROLONGED_BLACK, 1, 0, base, fine, layouts[last - step], lane, lanes)
-        block_smooth(PHASE_HALF_SWEEP, 0, 0, base, fine, fine, lane, lanes)
-        for _s in range(sweeps - 1):
-            block_smooth(PHASE_HALF_SWEEP, 1, 0, base, fine, fine, lane, lanes)
-            block_smooth(PHASE_HALF_SWEEP, 0, 0, base, fine, fine, lane, lanes)
+        block_prolong_add(base, fine, layouts[last - step], lane, lanes)
+        for _s in range(sweeps):
+            block_half_sweep(1, 0, base, fine, lane, lanes)
+            block_half_sweep(0, 0, base, fine, lane, lanes)
 
 
 COARSE_BLOCK_MAX_LANES = 512
-"""Threads of the coarse-end block on CUDA (its __launch_bounds__, so the compiler keeps the
-registers within what a 512-thread block may use)."""
-
-
-@wp.kernel(launch_bounds=COARSE_BLOCK_MAX_LANES)
-def coarse_vcycle(packed: wp.array(dtype=wp.float32), layouts: wp.array(dtype=LevelLayout), sweeps: int, coarsest_pairs: int):
-    """Fused layout: block_vcycle on the packed levels in global memory, in one block (launched
-    tiled, dim 1). Measured (docs/BENCHMARKS.md, runs 3 and 4): each phase is a global-memory round
-    trip on one SM plus a barrier, ~2.4 us, what the graph node it replaces costs."""
-    _block, lane = wp.tid()
-    block_vcycle(wp.uint64(packed.ptr), layouts, sweeps, coarsest_pairs, lane, wp.block_dim())
+"""Most threads of the coarse-end block on CUDA."""
 
 
 @wp.func

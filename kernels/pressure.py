@@ -27,8 +27,7 @@ CG layout (one solve; all scalars live on the device, so the loop runs under wp.
     init_scalars   its sums; convergence flag, counters
     loop body:     [z = M r (multigrid) ; dot_rz [sum]]  update_direction  apply_operator_dot [sum]
                    update_solution [sum of r.r]  replace_residual  iterate_scalars (the other sums)
-In the fused multigrid layout (multigrid.py) the V-cycle's last half sweep reduces r.z and
-dot_rz is not launched. The Jacobi preconditioner is fused: z = r / diag is formed inside
+The Jacobi preconditioner is fused: z = r / diag is formed inside
 update_direction and the next r.z inside update_solution, so Jacobi-PCG costs three full-grid
 kernels per iteration (plus the mostly idle replace_residual, two one-block sums and the one-block
 iterate_scalars).
@@ -59,7 +58,9 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 Array3 = wp.array3d(dtype=wp.float32)
-Array3d = wp.array3d(dtype=wp.float64)
+Flat = wp.array(dtype=wp.float32)
+"""A float32 grid array seen as one row (C order): the solve's kernels index cells through Stencil."""
+FlatD = wp.array(dtype=wp.float64)
 
 # slots of the float64 scalar buffer (each holds a finished sum; the rows of ``partials`` of the
 # same index hold the per-block sums of the reductions into it, see PARTIALS)
@@ -97,29 +98,81 @@ COUNTER_COUNT = 5
 # --- operator ------------------------------------------------------------------------------
 
 
+@wp.struct
+class Stencil:
+    """Flat (C-order) indices of one cell of an (nx, ny, nz) grid and of what the 7-point operator
+    reads there: the six neighbours, clamped into the array, and the cell's two faces per axis in
+    the face arrays ((nx + 1, ny, nz), (nx, ny + 1, nz), (nx, ny, nz + 1), C order). A neighbour
+    across a wall is some other cell of the array (or the cell itself at the ends); it is only ever
+    multiplied by that wall face's beta = 0, so any finite value gives the same result. Why flat:
+    one index and constant offsets instead of a 3D offset per access halved the half sweep's time
+    on the H100 (14.4 to 7.2 us on the seed grid, docs/BENCHMARKS.md, session 10)."""
+
+    cell: int
+    west: int
+    east: int
+    south: int
+    north: int
+    bottom: int
+    top: int
+    x_low: int
+    x_high: int
+    y_low: int
+    y_high: int
+    z_low: int
+    z_high: int
+
+
 @wp.func
-def apply_poisson(x: wp.array3d(dtype=Any), beta_x: Array3, beta_y: Array3, beta_z: Array3, i: int, j: int, k: int) -> wp.float64:
-    """(A x)_c = sum_f beta_f (x_c - x_nb) in float64, summed as differences: for the smooth fields
-    CG and multigrid produce, diag * x_c - sum beta x_nb would cancel and lose ~log10(6 / lambda_min)
-    digits (in float32 enough to stall CG near 1e-6). ``x`` is float32 or float64."""
-    nx = x.shape[0]
-    ny = x.shape[1]
-    nz = x.shape[2]
-    xc = wp.float64(x[i, j, k])
-    return (
-        wp.float64(beta_x[i, j, k]) * (xc - wp.float64(x[wp.max(i - 1, 0), j, k]))
-        + wp.float64(beta_x[i + 1, j, k]) * (xc - wp.float64(x[wp.min(i + 1, nx - 1), j, k]))
-        + wp.float64(beta_y[i, j, k]) * (xc - wp.float64(x[i, wp.max(j - 1, 0), k]))
-        + wp.float64(beta_y[i, j + 1, k]) * (xc - wp.float64(x[i, wp.min(j + 1, ny - 1), k]))
-        + wp.float64(beta_z[i, j, k]) * (xc - wp.float64(x[i, j, wp.max(k - 1, 0)]))
-        + wp.float64(beta_z[i, j, k + 1]) * (xc - wp.float64(x[i, j, wp.min(k + 1, nz - 1)]))
-    )
+def stencil(n: wp.vec3i, i: int, j: int, k: int) -> Stencil:
+    """The Stencil of cell (i, j, k) of an ``n`` grid."""
+    plane = n[1] * n[2]
+    last = n[0] * plane - 1
+    c = i * plane + j * n[2] + k
+    s = Stencil()
+    s.cell = c
+    s.west = wp.max(c - plane, 0)
+    s.east = wp.min(c + plane, last)
+    s.south = wp.max(c - n[2], 0)
+    s.north = wp.min(c + n[2], last)
+    s.bottom = wp.max(c - 1, 0)
+    s.top = wp.min(c + 1, last)
+    s.x_low = c
+    s.x_high = c + plane
+    s.y_low = c + i * n[2]
+    s.y_high = s.y_low + n[2]
+    s.z_low = c + i * n[1] + j
+    s.z_high = s.z_low + 1
+    return s
 
 
 @wp.func
 def cell_of(index: int, n: wp.vec3i) -> wp.vec3i:
     """Cell (i, j, k) of a C-order linear index."""
     return wp.vec3i(index // (n[1] * n[2]), (index // n[2]) % n[1], index % n[2])
+
+
+@wp.func
+def stencil_of(index: int, n: wp.vec3i) -> Stencil:
+    """The Stencil of the cell at C-order linear index ``index``."""
+    c = cell_of(index, n)
+    return stencil(n, c[0], c[1], c[2])
+
+
+@wp.func
+def apply_poisson(x: wp.array(dtype=Any), beta_x: Flat, beta_y: Flat, beta_z: Flat, s: Stencil) -> wp.float64:
+    """(A x)_c = sum_f beta_f (x_c - x_nb) in float64, summed as differences: for the smooth fields
+    CG and multigrid produce, diag * x_c - sum beta x_nb would cancel and lose ~log10(6 / lambda_min)
+    digits (in float32 enough to stall CG near 1e-6). ``x`` is float32 or float64 (flat)."""
+    xc = wp.float64(x[s.cell])
+    return (
+        wp.float64(beta_x[s.x_low]) * (xc - wp.float64(x[s.west]))
+        + wp.float64(beta_x[s.x_high]) * (xc - wp.float64(x[s.east]))
+        + wp.float64(beta_y[s.y_low]) * (xc - wp.float64(x[s.south]))
+        + wp.float64(beta_y[s.y_high]) * (xc - wp.float64(x[s.north]))
+        + wp.float64(beta_z[s.z_low]) * (xc - wp.float64(x[s.bottom]))
+        + wp.float64(beta_z[s.z_high]) * (xc - wp.float64(x[s.top]))
+    )
 
 
 @wp.func
@@ -158,15 +211,21 @@ def face_coefficients(rho: Array3, beta_x: Array3, beta_y: Array3, beta_z: Array
         beta_z[i, j, k] = b
 
 
+@wp.func
+def diagonal(beta_x: Flat, beta_y: Flat, beta_z: Flat, s: Stencil) -> float:
+    """diag(A) at the cell: sum_f beta_f over its six faces (the order gauss_seidel_value sums them in)."""
+    return beta_x[s.x_low] + beta_x[s.x_high] + beta_y[s.y_low] + beta_y[s.y_high] + beta_z[s.z_low] + beta_z[s.z_high]
+
+
 @wp.kernel
-def inverse_diagonal(beta_x: Array3, beta_y: Array3, beta_z: Array3, diag_inv: Array3):
-    """1 / diag(A) per cell (Jacobi preconditioner); 0 for a cell without open faces."""
-    i, j, k = wp.tid()
-    d = beta_x[i, j, k] + beta_x[i + 1, j, k] + beta_y[i, j, k] + beta_y[i, j + 1, k] + beta_z[i, j, k] + beta_z[i, j, k + 1]
+def inverse_diagonal(n: wp.vec3i, beta_x: Flat, beta_y: Flat, beta_z: Flat, diag_inv: Flat):
+    """1 / diag(A) per cell (Jacobi preconditioner); 0 for a cell without open faces. Launched over the cells."""
+    s = stencil_of(wp.tid(), n)
+    d = diagonal(beta_x, beta_y, beta_z, s)
     inv = float(0.0)
     if d > 0.0:
         inv = 1.0 / d
-    diag_inv[i, j, k] = inv
+    diag_inv[s.cell] = inv
 
 
 # --- CG ------------------------------------------------------------------------------------
@@ -219,13 +278,12 @@ def sum_partials(partials: wp.array2d(dtype=wp.float64), slots: wp.vec4i, count:
 
 
 @wp.kernel
-def sum_cells(stride: int, n: wp.vec3i, a: Array3, partials: wp.array2d(dtype=wp.float64), slot: int):
+def sum_cells(stride: int, n: wp.vec3i, a: Flat, partials: wp.array2d(dtype=wp.float64), slot: int):
     """partials[slot, block] = the block's sum of a (launched tiled; PARTIALS)."""
     block, lane = wp.tid()
     value = wp.float64(0.0)
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
-        c = cell_of(index, n)
-        value += wp.float64(a[c[0], c[1], c[2]])
+        value += wp.float64(a[index])
     total = block_sum(value)
     if lane == 0:
         partials[slot, block] = total
@@ -236,12 +294,12 @@ def begin_solve(
     stride: int,
     n: wp.vec3i,
     warm_start: int,
-    beta_x: Array3,
-    beta_y: Array3,
-    beta_z: Array3,
-    x0: Array3d,
-    b: Array3,
-    q: Array3,
+    beta_x: Flat,
+    beta_y: Flat,
+    beta_z: Flat,
+    x0: FlatD,
+    b: Flat,
+    q: Flat,
     scalars: wp.array(dtype=wp.float64),
     partials: wp.array2d(dtype=wp.float64),
 ):
@@ -254,15 +312,14 @@ def begin_solve(
     xb = wp.float64(0.0)
     xax = wp.float64(0.0)
     for index in range(block * wp.block_dim() + lane, count, stride):
-        c = cell_of(index, n)
-        bc = b[c[0], c[1], c[2]] - mean
-        b[c[0], c[1], c[2]] = bc
+        bc = b[index] - mean
+        b[index] = bc
         bb += wp.float64(bc) * wp.float64(bc)
         if warm_start != 0:
-            ax = apply_poisson(x0, beta_x, beta_y, beta_z, c[0], c[1], c[2])
-            q[c[0], c[1], c[2]] = float(ax)
-            xb += x0[c[0], c[1], c[2]] * wp.float64(bc)
-            xax += x0[c[0], c[1], c[2]] * ax
+            ax = apply_poisson(x0, beta_x, beta_y, beta_z, stencil_of(index, n))
+            q[index] = float(ax)
+            xb += x0[index] * wp.float64(bc)
+            xax += x0[index] * ax
     bb = block_sum(bb)
     xb = block_sum(xb)
     xax = block_sum(xax)
@@ -278,15 +335,15 @@ def start_solve(
     n: wp.vec3i,
     warm_start: int,
     jacobi: int,
-    x0: Array3d,
-    b: Array3,
-    q: Array3,
-    diag_inv: Array3,
+    x0: FlatD,
+    b: Flat,
+    q: Flat,
+    diag_inv: Flat,
     scalars: wp.array(dtype=wp.float64),
     partials: wp.array2d(dtype=wp.float64),
     # outputs
-    x: Array3d,
-    r: Array3,
+    x: FlatD,
+    r: Flat,
 ):
     """x = s x0 with s = x0.b / x0.A x0 (0 for a cold start): the multiple of the last solution
     closest to the answer in the A-norm, so a warm start never does worse than a cold one;
@@ -301,19 +358,18 @@ def start_solve(
     if warm_start != 0 and scalars[S_XAX] > wp.float64(0.0):
         s = scalars[S_XB] / scalars[S_XAX]
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
-        c = cell_of(index, n)
-        rc = b[c[0], c[1], c[2]]
+        rc = b[index]
         if s != wp.float64(0.0):
-            rc = float(wp.float64(rc) - s * wp.float64(q[c[0], c[1], c[2]]))
-        xc = s * x0[c[0], c[1], c[2]]
-        x[c[0], c[1], c[2]] = xc
-        r[c[0], c[1], c[2]] = rc
+            rc = float(wp.float64(rc) - s * wp.float64(q[index]))
+        xc = s * x0[index]
+        x[index] = xc
+        r[index] = rc
         rr2 = wp.float64(rc) * wp.float64(rc)
         rr += rr2
         rsum += wp.float64(rc)
         xsum += xc
         if jacobi != 0:
-            rz += rr2 * wp.float64(diag_inv[c[0], c[1], c[2]])
+            rz += rr2 * wp.float64(diag_inv[index])
     rr = block_sum(rr)
     rz = block_sum(rz)
     rsum = block_sum(rsum)
@@ -371,46 +427,44 @@ def init_scalars(
 
 
 @wp.kernel
-def dot_rz(stride: int, n: wp.vec3i, r: Array3, z: Array3, partials: wp.array2d(dtype=wp.float64)):
+def dot_rz(stride: int, n: wp.vec3i, r: Flat, z: Flat, partials: wp.array2d(dtype=wp.float64)):
     """partials[S_RZ, block] = the block's r.z (multigrid-preconditioned CG). Launched tiled."""
     block, lane = wp.tid()
     value = wp.float64(0.0)
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
-        c = cell_of(index, n)
-        value += wp.float64(r[c[0], c[1], c[2]]) * wp.float64(z[c[0], c[1], c[2]])
+        value += wp.float64(r[index]) * wp.float64(z[index])
     total = block_sum(value)
     if lane == 0:
         partials[S_RZ, block] = total
 
 
 @wp.kernel
-def update_direction(jacobi: int, r: Array3, z: Array3, diag_inv: Array3, scalars: wp.array(dtype=wp.float64), p: Array3):
+def update_direction(jacobi: int, r: Flat, z: Flat, diag_inv: Flat, scalars: wp.array(dtype=wp.float64), p: Flat):
     """p = z + beta p, beta = (r.z - r.z_old) / (r.z)_old (flexible CG; 0 on the first iteration);
-    z = r / diag for Jacobi."""
-    i, j, k = wp.tid()
+    z = r / diag for Jacobi. Launched over the cells."""
+    c = wp.tid()
     beta = float(0.0)
     if scalars[S_RZ_OLD] > wp.float64(0.0):
         beta = float((scalars[S_RZ] - scalars[S_RZ_CROSS_LAST]) / scalars[S_RZ_OLD])
     zc = float(0.0)
     if jacobi != 0:
-        zc = r[i, j, k] * diag_inv[i, j, k]
+        zc = r[c] * diag_inv[c]
     else:
-        zc = z[i, j, k]
-    p[i, j, k] = zc + beta * p[i, j, k]
+        zc = z[c]
+    p[c] = zc + beta * p[c]
 
 
 @wp.kernel
 def apply_operator_dot(
-    stride: int, n: wp.vec3i, beta_x: Array3, beta_y: Array3, beta_z: Array3, p: Array3, partials: wp.array2d(dtype=wp.float64), q: Array3
+    stride: int, n: wp.vec3i, beta_x: Flat, beta_y: Flat, beta_z: Flat, p: Flat, partials: wp.array2d(dtype=wp.float64), q: Flat
 ):
     """q = A p and partials[S_PQ, block] = the block's p.q. Launched tiled."""
     block, lane = wp.tid()
     value = wp.float64(0.0)
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
-        c = cell_of(index, n)
-        qc = apply_poisson(p, beta_x, beta_y, beta_z, c[0], c[1], c[2])
-        q[c[0], c[1], c[2]] = float(qc)
-        value += wp.float64(p[c[0], c[1], c[2]]) * qc
+        qc = apply_poisson(p, beta_x, beta_y, beta_z, stencil_of(index, n))
+        q[index] = float(qc)
+        value += wp.float64(p[index]) * qc
     total = block_sum(value)
     if lane == 0:
         partials[S_PQ, block] = total
@@ -421,14 +475,14 @@ def update_solution(
     stride: int,
     n: wp.vec3i,
     jacobi: int,
-    p: Array3,
-    q: Array3,
-    z: Array3,
-    diag_inv: Array3,
+    p: Flat,
+    q: Flat,
+    z: Flat,
+    diag_inv: Flat,
     scalars: wp.array(dtype=wp.float64),
     partials: wp.array2d(dtype=wp.float64),
-    x: Array3d,
-    r: Array3,
+    x: FlatD,
+    r: Flat,
 ):
     """alpha = r.z / p.Ap; x += alpha p; r -= alpha q; reduces r.r, r_new.z_old (flexible CG),
     sum r, sum x and, for Jacobi, the next r.z into ``partials``. ``z`` is the multigrid z (unused
@@ -443,22 +497,21 @@ def update_solution(
     if scalars[S_PQ] > wp.float64(0.0):
         alpha = scalars[S_RZ] / scalars[S_PQ]
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
-        c = cell_of(index, n)
-        xc = x[c[0], c[1], c[2]] + alpha * wp.float64(p[c[0], c[1], c[2]])
-        x[c[0], c[1], c[2]] = xc
+        xc = x[index] + alpha * wp.float64(p[index])
+        x[index] = xc
         xsum += xc
-        r_old = r[c[0], c[1], c[2]]
-        rc = r_old - float(alpha) * q[c[0], c[1], c[2]]
-        r[c[0], c[1], c[2]] = rc
+        r_old = r[index]
+        rc = r_old - float(alpha) * q[index]
+        r[index] = rc
         rr2 = wp.float64(rc) * wp.float64(rc)
         rr += rr2
         rsum += wp.float64(rc)
         if jacobi != 0:
-            dinv = wp.float64(diag_inv[c[0], c[1], c[2]])
+            dinv = wp.float64(diag_inv[index])
             rz += rr2 * dinv
             rz_cross += wp.float64(rc) * wp.float64(r_old) * dinv
         else:
-            rz_cross += wp.float64(rc) * wp.float64(z[c[0], c[1], c[2]])
+            rz_cross += wp.float64(rc) * wp.float64(z[index])
     rr = block_sum(rr)
     rz = block_sum(rz)
     rz_cross = block_sum(rz_cross)
@@ -478,15 +531,15 @@ def replace_residual(
     n: wp.vec3i,
     jacobi: int,
     tolerance_sq: wp.float64,
-    beta_x: Array3,
-    beta_y: Array3,
-    beta_z: Array3,
-    b: Array3,
-    x: Array3d,
-    diag_inv: Array3,
+    beta_x: Flat,
+    beta_y: Flat,
+    beta_z: Flat,
+    b: Flat,
+    x: FlatD,
+    diag_inv: Flat,
     scalars: wp.array(dtype=wp.float64),
     partials: wp.array2d(dtype=wp.float64),
-    r: Array3,
+    r: Flat,
 ):
     """Once the recursive residual has converged (S_RR finished just before): r = b - A x, reducing
     |r|^2 (and r.r/diag for Jacobi) into ``partials``. Launched tiled; the test is uniform, so
@@ -497,12 +550,11 @@ def replace_residual(
     rr = wp.float64(0.0)
     rz = wp.float64(0.0)
     for index in range(block * wp.block_dim() + lane, n[0] * n[1] * n[2], stride):
-        c = cell_of(index, n)
-        rc = wp.float64(b[c[0], c[1], c[2]]) - apply_poisson(x, beta_x, beta_y, beta_z, c[0], c[1], c[2])
-        r[c[0], c[1], c[2]] = float(rc)
+        rc = wp.float64(b[index]) - apply_poisson(x, beta_x, beta_y, beta_z, stencil_of(index, n))
+        r[index] = float(rc)
         rr += rc * rc
         if jacobi != 0:
-            rz += rc * rc * wp.float64(diag_inv[c[0], c[1], c[2]])
+            rz += rc * rc * wp.float64(diag_inv[index])
     rr = block_sum(rr)
     rz = block_sum(rz)
     if lane == 0:
@@ -564,13 +616,13 @@ def iterate_scalars(
 
 @wp.kernel
 def remove_mean_and_accumulate(
-    n: wp.vec3i, has_pressure: int, scalars: wp.array(dtype=wp.float64), x: Array3d, pressure_in: Array3, pressure_out: Array3
+    n: wp.vec3i, has_pressure: int, scalars: wp.array(dtype=wp.float64), x: FlatD, pressure_in: Flat, pressure_out: Flat
 ):
     """x -= mean(x) (fixes the free constant of the pure-Neumann solution; the sum comes from the
     kernel that last wrote x); if ``has_pressure``, p^{n+1} = p^n + x. ``pressure_out`` may alias
-    ``pressure_in``."""
-    i, j, k = wp.tid()
-    xc = x[i, j, k] - scalars[S_SUM_X] / wp.float64(n[0] * n[1] * n[2])
-    x[i, j, k] = xc
+    ``pressure_in``. Launched over the cells."""
+    c = wp.tid()
+    xc = x[c] - scalars[S_SUM_X] / wp.float64(n[0] * n[1] * n[2])
+    x[c] = xc
     if has_pressure != 0:
-        pressure_out[i, j, k] = float(wp.float64(pressure_in[i, j, k]) + xc)
+        pressure_out[c] = float(wp.float64(pressure_in[c]) + xc)

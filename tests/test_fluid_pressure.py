@@ -12,6 +12,7 @@ import warp as wp
 
 from fluid_helpers import apply_pressure_operator, divergence, solve_pressure_reference
 from warp_tumbler.fluid import FluidGrid, FluidModel, FluidSolver, PressureOptions, PressureSolver
+from warp_tumbler.kernels import multigrid as mgk
 from warp_tumbler.kernels import pressure as pk
 
 METHODS = ("jacobi", "multigrid")
@@ -140,6 +141,36 @@ def test_multigrid_preconditioner_is_symmetric_positive(shape, device):
     ma, mc = apply(a), apply(c)
     assert abs(np.sum(ma * c) - np.sum(a * mc)) <= 1e-5 * np.linalg.norm(ma) * np.linalg.norm(c)
     assert np.sum(ma * a) > 0.0
+
+
+def test_residual_after_black_sweep_is_the_residual(device):
+    """The V-cycle forms its residual right after a black half sweep as b - A x at the red cells and
+    exactly 0 at the black ones (multigrid.residual_pair), whose residual that sweep has just made 0
+    up to float32 round-off: checked against the float64 residual of the same x on the host, on an
+    odd grid (the last pair of a column holds one cell) with a density ratio of 2.7."""
+    shape = (12, 10, 7)
+    grid = FluidGrid(shape=shape, spacing=1e-3)
+    rho = lattice_density(shape, radius=3.0, pitch=7).astype(np.float32)
+    solver = PressureSolver(grid, options=PressureOptions(method="multigrid", multigrid_layout="separate"), device=device)
+    solver.set_density(wp.array(rho, device=device))
+    level = solver._levels[0]
+    rng = np.random.default_rng(3)
+    b = rng.standard_normal(shape).astype(np.float32)
+    level.b.assign(b)
+    level.x.assign(rng.standard_normal(shape).astype(np.float32))
+    solver._smooth(level, 0, from_zero=False)
+    solver._smooth(level, 1, from_zero=False)
+    wp.launch(mgk.residual_after_black, dim=math.prod(shape[:2]) * ((shape[2] + 1) // 2),
+              inputs=[level.n, *level.flat_beta, level.flat_b, level.flat_x, level.flat_r], device=device)
+    r = level.r.numpy().astype(np.float64)
+    exact = b - apply_pressure_operator(level.x.numpy(), rho)
+    i, j, k = np.indices(shape)
+    red = (i + j + k) % 2 == 0
+    scale = np.abs(exact).max()
+    assert np.all(r[~red] == 0.0)
+    assert np.abs(exact[~red]).max() <= 1e-5 * scale  # what the black cells' 0 leaves out: round-off
+    np.testing.assert_allclose(r[red], exact[red], rtol=0, atol=1e-5 * scale)
+    assert np.abs(exact[red]).min() > 0.0 and np.abs(exact[red]).mean() > 0.1 * scale  # the red residual is O(1): the check can fail
 
 
 def test_multigrid_and_jacobi_agree(device):
@@ -314,17 +345,6 @@ def assert_same_as_separate(results, layout, device):
         assert abs(stats.iterations - stats_sep.iterations) <= 1
 
 
-@pytest.mark.parametrize("options", [dict(), dict(coarse_block_lanes=32), dict(coarse_block_cells=0), dict(smoothing_sweeps=2)], ids=["default", "lanes32", "no-block", "V22"])
-def test_fused_multigrid_layout_matches_separate(options, device):
-    """The fused multigrid layout (fewer launches: from-zero pair, prolongation fused with the
-    black sweep, r.z in the finest red sweep, the coarse levels in one block) is the same V-cycle
-    as the separate one. Each cell value is computed by the same float32 operations in the same
-    order, so on the CPU z = M r and the whole solve agree to the bit; with 32 cooperative lanes in
-    the block a missing barrier shows as a wrong z (checked by removing one by hand: 39 instead of
-    8 iterations at 16^3)."""
-    assert_same_as_separate(layout_results(("separate", "fused"), options, device), "fused", device)
-
-
 @pytest.mark.parametrize(
     "options",
     [dict(), dict(smoothing_sweeps=2), dict(coarse_block_lanes=32), dict(coarse_block_lanes=32, smoothing_sweeps=2),
@@ -351,6 +371,22 @@ def test_shared_multigrid_layout_refuses_a_coarse_end_too_big_for_shared_memory(
         PressureSolver(grid, options=PressureOptions(multigrid_layout="shared", coarse_block_cells=40000), device=device)
     solver = PressureSolver(grid, options=PressureOptions(multigrid_layout="shared"), device=device)
     assert 0 < solver.block_shared_bytes <= 48 * 1024  # 8^3 and below: fits any CUDA device's default
+
+
+def test_shared_layout_fits_its_block_to_the_device(device, monkeypatch):
+    """coarse_block_cells=None (the default): where the levels of <= AUTO_BLOCK_CELLS cells do not
+    fit one block's shared memory, the largest of them gets its own kernels until the rest fit, and
+    the V-cycle is unchanged (the same bits as "separate" on the CPU). Here the device's limit is
+    lowered to just below what the default block needs."""
+    grid = FluidGrid(shape=(20, 13, 9), spacing=1e-3)
+    default = PressureSolver(grid, options=PressureOptions(method="multigrid"), device=device)
+    assert default._block_start == 1 and default.block_shared_bytes > 0  # 10 x 7 x 5 and below
+    monkeypatch.setattr(mgk, "block_shared_bytes_limit", lambda device, lanes: default.block_shared_bytes - 4)
+    fitted = PressureSolver(grid, options=PressureOptions(method="multigrid"), device=device)
+    assert fitted._block_start == 2 and 0 < fitted.block_shared_bytes < default.block_shared_bytes
+    with pytest.raises(ValueError, match="coarse_block_cells"):  # asked for explicitly: refused, not shrunk
+        PressureSolver(grid, options=PressureOptions(method="multigrid", coarse_block_cells=2048), device=device)
+    assert_same_as_separate(layout_results(("separate", "shared"), {}, device), "shared", device)
 
 
 # --- the dots: block partials summed in a fixed order (kernels/pressure.py PARTIALS) ------------
@@ -388,7 +424,7 @@ def test_partials_are_block_sums_added_in_a_fixed_order(lanes, device, cpu_block
     blocks = 45  # > 32 lanes: some lanes add two partials
     partials = wp.zeros((pk.SCALAR_COUNT, blocks), dtype=wp.float64, device=device)
     scalars = wp.zeros(pk.SCALAR_COUNT, dtype=wp.float64, device=device)
-    wp.launch_tiled(pk.sum_cells, dim=[blocks], inputs=[lanes * blocks, wp.vec3i(*shape), wp.array(a, device=device), partials, pk.S_SUM_B],
+    wp.launch_tiled(pk.sum_cells, dim=[blocks], inputs=[lanes * blocks, wp.vec3i(*shape), wp.array(a.ravel(), device=device), partials, pk.S_SUM_B],
                     block_dim=lanes, device=device)
     wp.launch_tiled(pk.sum_partials, dim=[1], inputs=[partials, wp.vec4i(pk.S_SUM_B, 0, 0, 0), 1, scalars], block_dim=lanes, device=device)
     row = partials.numpy()[pk.S_SUM_B]
@@ -422,14 +458,18 @@ def test_partials_are_block_sums_added_in_a_fixed_order(lanes, device, cpu_block
 # Iterations and relative residuals of the 16^3 lattice problem below before the partials
 # (float64 atomics of the block sums; measured on the CPU, where the atomics ran in block order,
 # so the partials summed in block order give the same bits there): cold, then warm-started from
-# the last solution for b (1 + 0.01 k) + c_k noise.
+# the last solution for b (1 + 0.01 k) + c_k noise. Jacobi's still hold to the bit after session
+# 10's flat indexing (kernels/pressure.py Stencil: the same operations in the same order).
+# Multigrid's were re-pinned in session 10, when the residual after the black half sweep became
+# exactly 0 at the black cells (multigrid.residual_pair; it was float32 round-off there): the same
+# iterations, the residuals moved by round-off (3.7402e-7, 2.3671e-7, 8.2684e-7 before).
 PINNED_SOLVES = {
     "jacobi": [(91, 9.81170281079706e-07), (13, 9.769427847203237e-07), (57, 9.918113399725104e-07)],
-    "multigrid": [(8, 3.7401551210029996e-07), (2, 2.3670819850746753e-07), (5, 8.268420110215179e-07)],
+    "multigrid": [(8, 3.751280053677324e-07), (2, 2.3693237004666083e-07), (5, 8.272602377546434e-07)],
 }
 
 
-@pytest.mark.parametrize("method, layout", [("jacobi", "separate"), ("multigrid", "separate"), ("multigrid", "fused"), ("multigrid", "shared")])
+@pytest.mark.parametrize("method, layout", [("jacobi", "separate"), ("multigrid", "separate"), ("multigrid", "shared")])
 def test_solves_match_the_atomic_version(method, layout, device, cpu_blocks):
     """The change from atomics to partials changes no solve: the same iterations and residual as
     before (PINNED_SOLVES) on the CPU to round-off (bits, in fact), and, with 7 blocks of 32 lanes

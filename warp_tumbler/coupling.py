@@ -104,7 +104,8 @@ class LiquidStepper(GraphStepper):
             grid=self.grid, gravity=tuple(cfg.scene.gravity), time_scheme=liquid.time_scheme,
             cfl_number=liquid.cfl_number,
             pressure=PressureOptions(method=liquid.pressure_method, tolerance=liquid.pressure_tolerance,
-                                     max_iterations=liquid.pressure_max_iterations)), device=self.device)
+                                     max_iterations=liquid.pressure_max_iterations,
+                                     smoothing_sweeps=liquid.pressure_smoothing_sweeps)), device=self.device)
         self.fluid_states = [self.solver.state(density=self.fluid_density, viscosity=self.fluid_viscosity)
                              for _ in range(2)]
         radius = model.particle_radius.numpy().astype(np.float64)

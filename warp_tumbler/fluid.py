@@ -44,8 +44,9 @@ __all__ = [
 
 TIME_SCHEMES = ("euler", "ab2")
 PRESSURE_METHODS = ("multigrid", "jacobi")
-MULTIGRID_LAYOUTS = ("fused", "separate", "shared")
-BLOCK_LAYOUTS = ("fused", "shared")  # the layouts that run the coarse end as one block
+MULTIGRID_LAYOUTS = ("shared", "separate")
+AUTO_BLOCK_CELLS = 2048
+"""PressureOptions.coarse_block_cells=None: the largest level the shared layout's block takes, if it fits."""
 
 _CUDA_BLOCK = 256  # threads per block of the tiled (reducing) kernels on CUDA; the CPU runs 1
 _BLOCKS_PER_SM = 8  # 8 x 256 threads fill an H100 SM (2048 resident threads)
@@ -173,25 +174,22 @@ class PressureOptions:
     coarsest_cells_per_axis: int = 2
     """Multigrid: coarsen until no axis has more cells than this (the coarsest level is solved by a
     single thread, mean removal plus the sweeps above, so keep it tiny)."""
-    multigrid_layout: str = "separate"
-    """Multigrid: "separate" (one kernel per half sweep, residual, restriction, prolongation),
-    "fused" (fewer launches) or "shared" (separate above the coarse end, the coarse end as one block
-    with its level data in shared memory); kernels/multigrid.py. The same V-cycle, the same bits on
-    the CPU. On the H100 fused was slower (2.98 against 2.60 ms per warm seed-grid solve, 426
-    against 371 us per iteration, docs/BENCHMARKS.md run 4): its one-block coarse end pays a
-    global-memory round trip per barrier, about what the graph nodes it replaces cost; "shared" keeps
-    those round trips inside shared memory (H100, session 9: 2.48 against separate's 2.66 ms per warm
-    solve, 2.37 ms with smoothing_sweeps=2; not the default: it refuses a GPU whose per-block shared
-    memory is too small, and has not yet run inside the coupled step on a GPU)."""
-    coarse_block_cells: int = 2048
-    """Fused and shared layouts: the levels below the finest with at most this many cells run as one
-    block of threads (one launch for the coarse end of the V-cycle); 0 puts only the coarsest level
-    there. Shared: the block's levels must fit one block's shared memory (PressureSolver raises a
-    ValueError naming this option otherwise; the seed grid's 2048-cell coarse end needs 54 KiB)."""
+    multigrid_layout: str = "shared"
+    """Multigrid: "shared" (one kernel per half sweep, residual, restriction and prolongation on the
+    larger levels, the coarse end as one block with its level data in shared memory) or "separate"
+    (those kernels on every level, down to a one-thread coarsest solve); kernels/multigrid.py. The
+    same V-cycle, the same bits on the CPU. On the H100 (docs/BENCHMARKS.md, liquid solver, session
+    10) a warm seed-grid solve to 1e-6 takes 1.53 ms shared against 1.84 ms separate."""
+    coarse_block_cells: int | None = None
+    """Shared layout: the levels below the finest with at most this many cells run as one block of
+    threads (one launch for the coarse end of the V-cycle); 0 puts only the coarsest level there.
+    They must fit one block's shared memory (PressureSolver raises a ValueError naming this option
+    otherwise). None: up to AUTO_BLOCK_CELLS cells, leaving out the largest of those levels until the
+    rest fit the device's block (the seed grid's 2048-cell coarse end needs 54 KiB; an H100 block
+    may have 227 KiB)."""
     coarse_block_lanes: int = 0
-    """Fused and shared layouts: threads of that block, at most 512 (0: 512 for fused and 384 for
-    shared on CUDA, kernels/multigrid.py SHARED_BLOCK_LANES; 1 on the CPU, which runs the phases in
-    order)."""
+    """Shared layout: threads of that block, at most 512 (0: 384 on CUDA, kernels/multigrid.py
+    SHARED_BLOCK_LANES; 1 on the CPU, which runs the phases in order)."""
 
     def __post_init__(self):
         if self.method not in PRESSURE_METHODS:
@@ -200,7 +198,8 @@ class PressureOptions:
             raise ValueError(f"PressureOptions.tolerance must be in (0, 1), got {self.tolerance}")
         if self.max_iterations < 1 or self.smoothing_sweeps < 1 or self.coarsest_sweeps < 0 or self.coarsest_cells_per_axis < 1:
             raise ValueError(f"PressureOptions: counts out of range in {self}")
-        if self.multigrid_layout not in MULTIGRID_LAYOUTS or self.coarse_block_cells < 0 or not 0 <= self.coarse_block_lanes <= mgk.COARSE_BLOCK_MAX_LANES:
+        if (self.multigrid_layout not in MULTIGRID_LAYOUTS or (self.coarse_block_cells is not None and self.coarse_block_cells < 0)
+                or not 0 <= self.coarse_block_lanes <= mgk.COARSE_BLOCK_MAX_LANES):
             raise ValueError(f"PressureOptions: multigrid layout out of range in {self}")
 
 
@@ -293,6 +292,12 @@ class PressureSolveStats:
         )
 
 
+def flat(a: wp.array | None) -> wp.array | None:
+    """A contiguous array as a 1D view of the same memory (the pressure kernels index flat,
+    kernels/pressure.py Stencil); None stays None."""
+    return None if a is None else a.reshape((a.size,))
+
+
 @dataclass
 class _Level:
     shape: tuple[int, int, int]
@@ -300,6 +305,12 @@ class _Level:
     x: wp.array  # correction
     b: wp.array  # right-hand side
     r: wp.array | None  # residual scratch (not on the coarsest level)
+
+    def __post_init__(self):
+        # the flat views the kernels take, made once (the 3D arrays stay for the host side)
+        self.n = wp.vec3i(*self.shape)
+        self.flat_beta = tuple(flat(a) for a in self.beta)
+        self.flat_x, self.flat_b, self.flat_r = flat(self.x), flat(self.b), flat(self.r)
 
 
 def reduction_launch_shape(cell_count: int, device) -> tuple[int, int]:
@@ -359,6 +370,10 @@ class PressureSolver:
         self._keep_going = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._n = wp.vec3i(*n)
         self._tolerance_sq = float(options.tolerance) ** 2
+        # the flat views the kernels take (kernels/pressure.py Stencil)
+        self._flat_rhs, self._flat_r, self._flat_p, self._flat_q = flat(self.rhs), flat(self._r), flat(self._p), flat(self._q)
+        self._flat_z, self._flat_diag_inv = flat(self._z), flat(self._diag_inv)
+        self._flat_beta = tuple(flat(a) for a in self.beta)
 
     @property
     def level_shapes(self) -> list[tuple[int, int, int]]:
@@ -369,19 +384,24 @@ class PressureSolver:
         shapes = [self.grid.shape]
         while max(shapes[-1]) > self.options.coarsest_cells_per_axis:
             shapes.append(tuple((n + 1) // 2 for n in shapes[-1]))
-        # fused and shared layouts: levels[_block_start:] run as one block, never the finest (its b
-        # and x are CG's r and z); a one-level hierarchy has no block (the one-thread coarsest solve)
-        small = [i for i, s in enumerate(shapes) if i > 0 and s[0] * s[1] * s[2] <= self.options.coarse_block_cells]
+        # shared layout: levels[_block_start:] run as one block, never the finest (its b and x are
+        # CG's r and z); a one-level hierarchy has no block (the one-thread coarsest solve)
+        auto = self.options.coarse_block_cells is None
+        block_cells = AUTO_BLOCK_CELLS if auto else self.options.coarse_block_cells
+        small = [i for i, s in enumerate(shapes) if i > 0 and s[0] * s[1] * s[2] <= block_cells]
         self._block_start = min(small + [len(shapes) - 1])
-        default_lanes = mgk.SHARED_BLOCK_LANES if self.options.multigrid_layout == "shared" else mgk.COARSE_BLOCK_MAX_LANES
-        self._block_lanes = self.options.coarse_block_lanes or (default_lanes if self.device.is_cuda else 1)
+        self._block_lanes = self.options.coarse_block_lanes or (mgk.SHARED_BLOCK_LANES if self.device.is_cuda else 1)
+        if auto and self.options.multigrid_layout == "shared":
+            limit = mgk.block_shared_bytes_limit(self.device, self._block_lanes)
+            while self._block_start < len(shapes) - 1 and 4 * mgk.coarse_end_packing(shapes[self._block_start:])[1] > limit:
+                self._block_start += 1  # that level gets its own kernels instead
         self._block_kernel = None
         self.block_shared_bytes = 0
         """Shared layout: bytes of the coarse-end block's shared tile (0 otherwise)."""
         self.block_loaded_bytes = 0
         """Shared layout: bytes the block copies in from global memory per V-cycle (its levels' beta and
         the top level's b: kernels/multigrid.py coarse_end_packing)."""
-        blocked = self.options.multigrid_layout in BLOCK_LAYOUTS and self._block_start > 0
+        blocked = self.options.multigrid_layout == "shared" and self._block_start > 0
         for index, shape in enumerate(shapes[: self._block_start] if blocked else shapes):
             if index == 0:
                 beta, x, b = self.beta, self._z, self._r
@@ -396,23 +416,19 @@ class PressureSolver:
 
     def _pack_block_levels(self, shapes: list[tuple[int, int, int]]) -> None:
         """The block's levels ``shapes`` (top first) as views of one packed buffer (kernels/multigrid.py,
-        coarse_end_packing), which the block kernel rebuilds from its base address: in global memory
-        (fused) or in a shared tile (shared). Shared: refuse a coarse end that does not fit one
-        block's shared memory."""
+        coarse_end_packing), which the block kernel copies into a shared tile and rebuilds from its
+        base address. Refuse a coarse end that does not fit one block's shared memory."""
         offsets, floats = mgk.coarse_end_packing(shapes)
-        if self.options.multigrid_layout == "shared":
-            self.block_shared_bytes = 4 * floats
-            self.block_loaded_bytes = 4 * offsets[0]["x"]
-            limit = mgk.block_shared_bytes_limit(self.device, self._block_lanes)
-            if self.block_shared_bytes > limit:
-                raise ValueError(
-                    f"PressureOptions.coarse_block_cells={self.options.coarse_block_cells} with multigrid_layout='shared': the block's "
-                    f"levels {shapes} need {self.block_shared_bytes} B of shared memory, more than the {limit} B one block of "
-                    f"{self._block_lanes} lanes can have on {self.device}; lower coarse_block_cells"
-                )
-            self._block_kernel = mgk.shared_coarse_vcycle(floats, self._block_lanes)
-        else:
-            self._block_kernel = mgk.coarse_vcycle
+        self.block_shared_bytes = 4 * floats
+        self.block_loaded_bytes = 4 * offsets[0]["x"]
+        limit = mgk.block_shared_bytes_limit(self.device, self._block_lanes)
+        if self.block_shared_bytes > limit:
+            raise ValueError(
+                f"PressureOptions.coarse_block_cells={self.options.coarse_block_cells} with multigrid_layout='shared': the block's "
+                f"levels {shapes} need {self.block_shared_bytes} B of shared memory, more than the {limit} B one block of "
+                f"{self._block_lanes} lanes can have on {self.device}; lower coarse_block_cells, or leave it None to fit the device"
+            )
+        self._block_kernel = mgk.shared_coarse_vcycle(floats, self._block_lanes)
         self._packed = wp.zeros(floats, dtype=wp.float32, device=self.device)
         layouts = []
         for index, (shape, offset) in enumerate(zip(shapes, offsets)):
@@ -438,19 +454,14 @@ class PressureSolver:
             cx, cy, cz = coarse.shape
             wp.launch(mgk.coarsen_coefficients, dim=(cx + 1, cy + 1, cz + 1), inputs=[*fine.beta, *coarse.beta], device=self.device)
         if self._jacobi:
-            wp.launch(pk.inverse_diagonal, dim=self.grid.shape, inputs=[*self.beta, self._diag_inv], device=self.device)
+            wp.launch(pk.inverse_diagonal, dim=self.grid.cell_count, inputs=[self._n, *self._flat_beta, self._flat_diag_inv], device=self.device)
 
     # -- preconditioner --
 
-    def _smooth(self, level: _Level, color: int, from_zero: bool, kernel=mgk.smooth_red_black, x_coarse=None) -> None:
+    def _smooth(self, level: _Level, colour: int, from_zero: bool) -> None:
         nx, ny, nz = level.shape
-        x_coarse = level.x if x_coarse is None else x_coarse
-        wp.launch(kernel, dim=(nx, ny, (nz + 1) // 2), inputs=[color, int(from_zero), *level.beta, level.b, x_coarse, level.x], device=self.device)
-
-    @property
-    def _fused_dot(self) -> bool:
-        """The V-cycle accumulates r.z itself (fused layout with the finest level outside the block)."""
-        return not self._jacobi and self.options.multigrid_layout == "fused" and self._block_start > 0
+        wp.launch(mgk.smooth_red_black, dim=nx * ny * ((nz + 1) // 2), inputs=[level.n, colour, int(from_zero), *level.flat_beta, level.flat_b, level.flat_x],
+                  device=self.device)
 
     @property
     def _own_kernel_levels(self) -> int:
@@ -459,47 +470,18 @@ class PressureSolver:
 
     def _coarse_end(self) -> None:
         """The V-cycle below the levels with their own kernels: one block over levels[_block_start:]
-        (fused: packed in global memory; shared: in shared memory), else the one-thread solve of
-        the coarsest level."""
+        in shared memory (shared layout), else the one-thread solve of the coarsest level."""
         if self._block_kernel is not None:
             wp.launch_tiled(self._block_kernel, dim=[1], inputs=[self._packed, self._layouts, self.options.smoothing_sweeps, self.options.coarsest_sweeps],
                             block_dim=self._block_lanes, device=self.device)
         else:
             coarsest = self._levels[-1]
-            wp.launch(mgk.solve_coarsest, dim=1, inputs=[self.options.coarsest_sweeps, *coarsest.beta, coarsest.b, coarsest.x], device=self.device)
-
-    def _vcycle_fused(self) -> None:
-        """z = M r, the V-cycle of _vcycle in the fused layout (kernels/multigrid.py): per level above
-        the block, the from-zero pair, residual and restriction; the block; prolongation fused with
-        the black half sweep, then red (on the finest level accumulating r.z for CG)."""
-        levels, dev = self._levels, self.device
-        sweeps = self.options.smoothing_sweeps
-        for index in range(self._own_kernel_levels):
-            fine, coarse = levels[index], levels[index + 1]
-            self._smooth(fine, 0, False, kernel=mgk.smooth_from_zero_pair)
-            for _ in range(sweeps - 1):
-                self._smooth(fine, 0, from_zero=False)
-                self._smooth(fine, 1, from_zero=False)
-            wp.launch(mgk.residual, dim=fine.shape, inputs=[*fine.beta, fine.b, fine.x, fine.r], device=dev)
-            wp.launch(mgk.restrict_residual, dim=coarse.shape, inputs=[int(index == 0), self._scalars, fine.r, coarse.b], device=dev)
-        self._coarse_end()
-        for index in reversed(range(self._own_kernel_levels)):
-            fine, coarse = levels[index], levels[index + 1]
-            self._smooth(fine, 1, False, kernel=mgk.smooth_prolonged_black, x_coarse=coarse.x)
-            for sweep in range(sweeps):
-                if sweep > 0:
-                    self._smooth(fine, 1, from_zero=False)
-                if index == 0 and sweep == sweeps - 1:
-                    self._reduce(mgk.smooth_red_black_dot, [self._n, 0, *fine.beta, fine.b, fine.x, self._partials])
-                else:
-                    self._smooth(fine, 0, from_zero=False)
+            wp.launch(mgk.solve_coarsest, dim=1, inputs=[coarsest.n, self.options.coarsest_sweeps, *coarsest.flat_beta, coarsest.flat_b, coarsest.flat_x],
+                      device=self.device)
 
     def _vcycle(self) -> None:
         """z = M r: one symmetric V-cycle on level 0's (b = r, x = z). Separate: every level's own
         kernels down to the one-thread coarsest solve; shared: the same kernels above the block."""
-        if self.options.multigrid_layout == "fused":
-            self._vcycle_fused()
-            return
         levels, dev = self._levels, self.device
         sweeps = self.options.smoothing_sweeps
         for index in range(self._own_kernel_levels):
@@ -507,12 +489,14 @@ class PressureSolver:
             for sweep in range(sweeps):
                 self._smooth(fine, 0, from_zero=sweep == 0)
                 self._smooth(fine, 1, from_zero=False)
-            wp.launch(mgk.residual, dim=fine.shape, inputs=[*fine.beta, fine.b, fine.x, fine.r], device=dev)
-            wp.launch(mgk.restrict_residual, dim=coarse.shape, inputs=[int(index == 0), self._scalars, fine.r, coarse.b], device=dev)
+            nx, ny, nz = fine.shape
+            wp.launch(mgk.residual_after_black, dim=nx * ny * ((nz + 1) // 2), inputs=[fine.n, *fine.flat_beta, fine.flat_b, fine.flat_x, fine.flat_r], device=dev)
+            wp.launch(mgk.restrict_residual, dim=math.prod(coarse.shape), inputs=[int(index == 0), self._scalars, fine.n, coarse.n, fine.flat_r, coarse.flat_b],
+                      device=dev)
         self._coarse_end()
         for index in reversed(range(self._own_kernel_levels)):
             fine, coarse = levels[index], levels[index + 1]
-            wp.launch(mgk.prolong_add, dim=fine.shape, inputs=[coarse.x, fine.x], device=dev)
+            wp.launch(mgk.prolong_add, dim=math.prod(fine.shape), inputs=[fine.n, coarse.n, coarse.flat_x, fine.flat_x], device=dev)
             for _ in range(sweeps):
                 self._smooth(fine, 1, from_zero=False)
                 self._smooth(fine, 0, from_zero=False)
@@ -546,20 +530,17 @@ class PressureSolver:
     def _iteration(self) -> None:
         n = self._n
         jacobi = int(self._jacobi)
+        r, p, q, z, diag_inv, beta = self._flat_r, self._flat_p, self._flat_q, self._flat_z, self._flat_diag_inv, self._flat_beta
         if not self._jacobi:
             self._vcycle()
-            if not self._fused_dot:
-                self._reduce(pk.dot_rz, [n, self._r, self._z, self._partials])
+            self._reduce(pk.dot_rz, [n, r, z, self._partials])
             self._finish(pk.S_RZ)  # read by update_direction and update_solution (Jacobi's r.z: iterate_scalars)
-        wp.launch(pk.update_direction, dim=self.grid.shape, inputs=[jacobi, self._r, self._z, self._diag_inv, self._scalars, self._p], device=self.device)
-        self._reduce(pk.apply_operator_dot, [n, *self.beta, self._p, self._partials, self._q])
+        wp.launch(pk.update_direction, dim=self.grid.cell_count, inputs=[jacobi, r, z, diag_inv, self._scalars, p], device=self.device)
+        self._reduce(pk.apply_operator_dot, [n, *beta, p, self._partials, q])
         self._finish(pk.S_PQ)  # read by update_solution
-        self._reduce(pk.update_solution, [n, jacobi, self._p, self._q, self._z, self._diag_inv, self._scalars, self._partials, self._solution, self._r])
+        self._reduce(pk.update_solution, [n, jacobi, p, q, z, diag_inv, self._scalars, self._partials, self._solution, r])
         self._finish(pk.S_RR)  # read by replace_residual; iterate_scalars finishes the other sums
-        self._reduce(
-            pk.replace_residual,
-            [n, jacobi, self._tolerance_sq, *self.beta, self.rhs, self._solution, self._diag_inv, self._scalars, self._partials, self._r],
-        )
+        self._reduce(pk.replace_residual, [n, jacobi, self._tolerance_sq, *beta, self._flat_rhs, self._solution, diag_inv, self._scalars, self._partials, r])
         self._one_block(pk.iterate_scalars, [n, self._tolerance_sq, self.options.max_iterations, self._partials, self._scalars, self._counters, self._keep_going])
 
     def solve(self, *, solution_in: wp.array, solution_out: wp.array, pressure_in: wp.array | None = None, pressure_out: wp.array | None = None) -> None:
@@ -569,17 +550,20 @@ class PressureSolver:
         n, dev = self._n, self.device
         warm = int(self.options.warm_start)
         jacobi = int(self._jacobi)
-        self._reduce(pk.sum_cells, [n, self.rhs, self._partials, pk.S_SUM_B])
+        b, beta = self._flat_rhs, self._flat_beta
+        x0, x = flat(solution_in), flat(solution_out)
+        self._reduce(pk.sum_cells, [n, b, self._partials, pk.S_SUM_B])
         self._finish(pk.S_SUM_B)  # read by begin_solve
-        self._reduce(pk.begin_solve, [n, warm, *self.beta, solution_in, self.rhs, self._q, self._scalars, self._partials])
+        self._reduce(pk.begin_solve, [n, warm, *beta, x0, b, self._flat_q, self._scalars, self._partials])
         self._finish(pk.S_BB_NEXT, pk.S_XB, pk.S_XAX)  # read by start_solve (|b|^2: init_scalars)
-        self._reduce(pk.start_solve, [n, warm, jacobi, solution_in, self.rhs, self._q, self._diag_inv, self._scalars, self._partials, solution_out, self._r])
+        self._reduce(pk.start_solve, [n, warm, jacobi, x0, b, self._flat_q, self._flat_diag_inv, self._scalars, self._partials, x, self._flat_r])
         self._one_block(pk.init_scalars, [n, self._tolerance_sq, self.options.max_iterations, self._partials, self._scalars, self._counters, self._keep_going])
-        self._solution = solution_out
+        self._solution = x
         wp.capture_while(self._keep_going, self._iteration)
         has_pressure = int(pressure_in is not None and pressure_out is not None)
         wp.launch(
-            pk.remove_mean_and_accumulate, dim=self.grid.shape, inputs=[n, has_pressure, self._scalars, solution_out, pressure_in, pressure_out], device=dev
+            pk.remove_mean_and_accumulate, dim=self.grid.cell_count,
+            inputs=[n, has_pressure, self._scalars, x, flat(pressure_in) if has_pressure else None, flat(pressure_out) if has_pressure else None], device=dev,
         )
 
     def stats(self) -> PressureSolveStats:
