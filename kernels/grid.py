@@ -231,49 +231,65 @@ def momentum_tendency(
 
 # --- kernels -------------------------------------------------------------------------------
 
+# PER_AXIS. A kernel that works on one velocity component is built once per component
+# (make_*(component); the module-level name is the tuple of the three, indexed by the axis) with
+# the axis a compile-time constant (wp.static). The generic operators above branch on the axis and
+# index vectors by it; with a run-time axis every thread carries those branches, and a vector
+# indexed by a run-time value lives in local memory. The same operations, so the same bits (the
+# predictor: 5.8x faster on the CPU here, session 10).
 
-@wp.kernel
-def advance_momentum(
-    axis: int,
-    grid: Grid,
-    dt: float,
-    gravity: wp.vec3,
-    scheme: int,
-    u: Array3,
-    v: Array3,
-    w: Array3,
-    rho: Array3,
-    mu: Array3,
-    pressure: Array3,
-    rho_next: Array3,
-    wall_omega: wp.array(dtype=wp.float32),
-    force: Array3,
-    has_force: int,
-    tendency_prev: Array3,
-    has_tendency_prev: wp.array(dtype=wp.int32),
-    # outputs
-    velocity_out: Array3,
-    tendency_out: Array3,
-):
-    """Provisional velocity u~ of component ``axis`` (launched over its face array):
-    rho^{n+1} u~ = rho^n u^n + dt (G* - grad p^n + force); ``force`` [N/m^3] is read if ``has_force``."""
-    i, j, k = wp.tid()
-    q = wp.vec3i(i, j, k)
-    n = grid.shape
-    if is_wall_face(n, axis, q):
-        velocity_out[i, j, k] = 0.0
-        return
-    g = momentum_tendency(u, v, w, rho, mu, grid, wall_omega, gravity, axis, q)
-    explicit = g
-    if scheme == SCHEME_AB2:
-        tendency_out[i, j, k] = g
-        if has_tendency_prev[0] != 0:
-            explicit = 1.5 * g - 0.5 * tendency_prev[i, j, k]
-    explicit -= grad_face(pressure, axis, q, grid.spacing)
-    if has_force != 0:
-        explicit += force[i, j, k]
-    momentum = interp_face(rho, n, axis, q) * face_value(u, v, w, axis, q) + dt * explicit
-    velocity_out[i, j, k] = momentum / interp_face(rho_next, n, axis, q)
+
+def make_advance_momentum(component: int):
+    """advance_momentum for the velocity component ``component``, the axis a compile-time constant (PER_AXIS)."""
+
+    @wp.kernel(name=f"advance_momentum_{component}")
+    def advance_momentum(
+        grid: Grid,
+        dt: float,
+        gravity: wp.vec3,
+        scheme: int,
+        u: Array3,
+        v: Array3,
+        w: Array3,
+        rho: Array3,
+        mu: Array3,
+        pressure: Array3,
+        rho_next: Array3,
+        wall_omega: wp.array(dtype=wp.float32),
+        force: Array3,
+        has_force: int,
+        tendency_prev: Array3,
+        has_tendency_prev: wp.array(dtype=wp.int32),
+        # outputs
+        velocity_out: Array3,
+        tendency_out: Array3,
+    ):
+        """Provisional velocity u~ of component ``axis`` (launched over its face array):
+        rho^{n+1} u~ = rho^n u^n + dt (G* - grad p^n + force); ``force`` [N/m^3] is read if ``has_force``."""
+        axis = wp.static(component)  # a compile-time constant: the branches on it fold away
+        i, j, k = wp.tid()
+        q = wp.vec3i(i, j, k)
+        n = grid.shape
+        if is_wall_face(n, axis, q):
+            velocity_out[i, j, k] = 0.0
+            return
+        g = momentum_tendency(u, v, w, rho, mu, grid, wall_omega, gravity, axis, q)
+        explicit = g
+        if scheme == SCHEME_AB2:
+            tendency_out[i, j, k] = g
+            if has_tendency_prev[0] != 0:
+                explicit = 1.5 * g - 0.5 * tendency_prev[i, j, k]
+        explicit -= grad_face(pressure, axis, q, grid.spacing)
+        if has_force != 0:
+            explicit += force[i, j, k]
+        momentum = interp_face(rho, n, axis, q) * face_value(u, v, w, axis, q) + dt * explicit
+        velocity_out[i, j, k] = momentum / interp_face(rho_next, n, axis, q)
+
+    return advance_momentum
+
+
+advance_momentum = tuple(make_advance_momentum(component) for component in range(3))
+"""One kernel per velocity component (make_advance_momentum); launch advance_momentum[axis]."""
 
 
 @wp.kernel
@@ -283,14 +299,24 @@ def projection_rhs(u: Array3, v: Array3, w: Array3, h: float, dt: float, rhs: Ar
     rhs[i, j, k] = -h * h * div_ccc(u, v, w, i, j, k, h) / dt
 
 
-@wp.kernel
-def correct_velocity(axis: int, n: wp.vec3i, h: float, dt: float, phi: wp.array3d(dtype=wp.float64), beta: Array3, velocity: Array3):
-    """u = u~ - dt beta grad(phi) on the interior faces of component ``axis`` (beta = 1/rho_face^{n+1})."""
-    i, j, k = wp.tid()
-    q = wp.vec3i(i, j, k)
-    if is_wall_face(n, axis, q):
-        return
-    velocity[i, j, k] = velocity[i, j, k] - dt * beta[i, j, k] * grad_face(phi, axis, q, h)
+def make_correct_velocity(component: int):
+    """correct_velocity for the velocity component ``component``, the axis a compile-time constant (PER_AXIS)."""
+
+    @wp.kernel(name=f"correct_velocity_{component}")
+    def correct_velocity(n: wp.vec3i, h: float, dt: float, phi: wp.array3d(dtype=wp.float64), beta: Array3, velocity: Array3):
+        """u = u~ - dt beta grad(phi) on the interior faces of component ``axis`` (beta = 1/rho_face^{n+1})."""
+        axis = wp.static(component)  # a compile-time constant: the branches on it fold away
+        i, j, k = wp.tid()
+        q = wp.vec3i(i, j, k)
+        if is_wall_face(n, axis, q):
+            return
+        velocity[i, j, k] = velocity[i, j, k] - dt * beta[i, j, k] * grad_face(phi, axis, q, h)
+
+    return correct_velocity
+
+
+correct_velocity = tuple(make_correct_velocity(component) for component in range(3))
+"""One kernel per velocity component (make_correct_velocity); launch correct_velocity[axis]."""
 
 
 @wp.kernel

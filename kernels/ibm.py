@@ -353,48 +353,67 @@ def face_density(density: Array3, n: wp.vec3i, axis: int, q: wp.vec3i) -> float:
     return 0.5 * (a + b)
 
 
-@wp.kernel
-def add_volume_force(
-    axis: int,
-    grid: Grid,
-    rule: FractionRule,
-    dt: float,
-    sphere_position: wp.array(dtype=wp.vec3d),
-    sphere_radius: wp.array(dtype=wp.float32),
-    sphere_velocity: wp.array(dtype=wp.vec3),
-    sphere_angular_velocity: wp.array(dtype=wp.vec3),
-    density: Array3,
-    divisor: Array3,
-    velocity: Array3,
-    near: NearSurfaceRule,
-    # outputs
-    force: Array3,
-):
-    """force += a_s rho_face (u_p - u)/dt on the ``axis``-faces of sphere s's box, with
-    a_s = alpha_s / divisor (= alpha_s unless spheres overlap there) and u_p = U_s + Omega_s x r
-    at the face [N/m^3]; applied as u += dt force / rho_face it moves each face the fraction a_s
-    of the way to the rigid motion. Wall faces are skipped (fixed at 0), and cut faces near another
-    surface when ``near`` says so (forcing_fraction)."""
-    s, local = wp.tid()
-    q, d, alpha = sphere_entry_fraction(grid, rule, axis, sphere_position[s], sphere_radius[s], local)
-    alpha = forcing_fraction(near, sphere_position[s], s, d, alpha)
-    if alpha <= 0.0 or is_wall_face(grid.shape, axis, q):
-        return
-    alpha = alpha / divisor[q[0], q[1], q[2]]
-    target = sphere_velocity[s] + wp.cross(sphere_angular_velocity[s], d)
-    rho = face_density(density, grid.shape, axis, q)
-    wp.atomic_add(force, q[0], q[1], q[2], alpha * rho * (target[axis] - velocity[q[0], q[1], q[2]]) / dt)
+def make_add_volume_force(component: int):
+    """add_volume_force for the velocity component ``component``, the axis a compile-time constant (grid.py, PER_AXIS)."""
+
+    @wp.kernel(name=f"add_volume_force_{component}")
+    def add_volume_force(
+        grid: Grid,
+        rule: FractionRule,
+        dt: float,
+        sphere_position: wp.array(dtype=wp.vec3d),
+        sphere_radius: wp.array(dtype=wp.float32),
+        sphere_velocity: wp.array(dtype=wp.vec3),
+        sphere_angular_velocity: wp.array(dtype=wp.vec3),
+        density: Array3,
+        divisor: Array3,
+        velocity: Array3,
+        near: NearSurfaceRule,
+        # outputs
+        force: Array3,
+    ):
+        """force += a_s rho_face (u_p - u)/dt on the ``axis``-faces of sphere s's box, with
+        a_s = alpha_s / divisor (= alpha_s unless spheres overlap there) and u_p = U_s + Omega_s x r
+        at the face [N/m^3]; applied as u += dt force / rho_face it moves each face the fraction a_s
+        of the way to the rigid motion. Wall faces are skipped (fixed at 0), and cut faces near another
+        surface when ``near`` says so (forcing_fraction)."""
+        axis = wp.static(component)  # a compile-time constant: the branches on it fold away
+        s, local = wp.tid()
+        q, d, alpha = sphere_entry_fraction(grid, rule, axis, sphere_position[s], sphere_radius[s], local)
+        alpha = forcing_fraction(near, sphere_position[s], s, d, alpha)
+        if alpha <= 0.0 or is_wall_face(grid.shape, axis, q):
+            return
+        alpha = alpha / divisor[q[0], q[1], q[2]]
+        target = sphere_velocity[s] + wp.cross(sphere_angular_velocity[s], d)
+        rho = face_density(density, grid.shape, axis, q)
+        wp.atomic_add(force, q[0], q[1], q[2], alpha * rho * (target[axis] - velocity[q[0], q[1], q[2]]) / dt)
+
+    return add_volume_force
 
 
-@wp.kernel
-def apply_face_force(axis: int, n: wp.vec3i, dt: float, density: Array3, force: Array3, velocity: Array3):
-    """u += dt force / rho_face on the interior ``axis``-faces (wall faces stay 0): how the
-    forcing densities above are meant to act on u~ (the momentum kernel's rho^{n+1} u~ += dt f)."""
-    i, j, k = wp.tid()
-    q = wp.vec3i(i, j, k)
-    if is_wall_face(n, axis, q):
-        return
-    velocity[i, j, k] = velocity[i, j, k] + dt * force[i, j, k] / face_density(density, n, axis, q)
+add_volume_force = tuple(make_add_volume_force(component) for component in range(3))
+"""One kernel per velocity component (make_add_volume_force); launch add_volume_force[axis]."""
+
+
+def make_apply_face_force(component: int):
+    """apply_face_force for the velocity component ``component``, the axis a compile-time constant (grid.py, PER_AXIS)."""
+
+    @wp.kernel(name=f"apply_face_force_{component}")
+    def apply_face_force(n: wp.vec3i, dt: float, density: Array3, force: Array3, velocity: Array3):
+        """u += dt force / rho_face on the interior ``axis``-faces (wall faces stay 0): how the
+        forcing densities above are meant to act on u~ (the momentum kernel's rho^{n+1} u~ += dt f)."""
+        axis = wp.static(component)  # a compile-time constant: the branches on it fold away
+        i, j, k = wp.tid()
+        q = wp.vec3i(i, j, k)
+        if is_wall_face(n, axis, q):
+            return
+        velocity[i, j, k] = velocity[i, j, k] + dt * force[i, j, k] / face_density(density, n, axis, q)
+
+    return apply_face_force
+
+
+apply_face_force = tuple(make_apply_face_force(component) for component in range(3))
+"""One kernel per velocity component (make_apply_face_force); launch apply_face_force[axis]."""
 
 
 @wp.func
@@ -613,6 +632,17 @@ def delta_stencil(kind: int, t: wp.float64):
 
 
 @wp.func
+def delta_support(grid: Grid, kind: int, axis: int, x: wp.vec3d):
+    """The delta's support around position ``x`` [m] on the ``axis``-faces: its first index along
+    each axis and the weights along each (delta_stencil per axis)."""
+    t = index_coordinate(grid, axis, x)
+    i0, wx = delta_stencil(kind, t[0])
+    j0, wy = delta_stencil(kind, t[1])
+    k0, wz = delta_stencil(kind, t[2])
+    return i0, j0, k0, wx, wy, wz
+
+
+@wp.func
 def delta_weight(wx: wp.vec4, wy: wp.vec4, wz: wp.vec4, a: int, b: int, c: int) -> float:
     return wx[a] * wy[b] * wz[c]
 
@@ -665,40 +695,46 @@ def ghost_wall_term(grid: Grid, wall_omega: wp.array(dtype=wp.float32), axis: in
     return term
 
 
-@wp.kernel
-def interpolate_component(
-    axis: int,
-    grid: Grid,
-    delta_kind: int,
-    wall_omega: wp.array(dtype=wp.float32),
-    velocity: Array3,
-    marker_position: wp.array(dtype=wp.vec3d),
-    # outputs
-    marker_velocity: wp.array(dtype=wp.vec3),
-):
-    """Component ``axis`` of U(X_m) = sum_q u_q delta_h(x_q - X_m) h^3 into marker_velocity[m]
-    (the other components are left as they are: launch once per component)."""
-    m = wp.tid()
-    t = index_coordinate(grid, axis, marker_position[m])
-    i0, wx = delta_stencil(delta_kind, t[0])
-    j0, wy = delta_stencil(delta_kind, t[1])
-    k0, wz = delta_stencil(delta_kind, t[2])
-    width = delta_width(delta_kind)
-    shape = location_shape(grid.shape, axis)
-    acc = float(0.0)
-    for a in range(width):
-        for b in range(width):
-            for c in range(width):
-                q = wp.vec3i(i0 + a, j0 + b, k0 + c)
-                weight = delta_weight(wx, wy, wz, a, b, c)
-                if in_array(shape, q):
-                    acc += weight * velocity[q[0], q[1], q[2]]
-                else:
-                    mq, sign = mirror_face(grid.shape, axis, q)
-                    acc += weight * (ghost_wall_term(grid, wall_omega, axis, q, mq) + sign * velocity[mq[0], mq[1], mq[2]])
-    result = marker_velocity[m]
-    result[axis] = acc
-    marker_velocity[m] = result
+def make_interpolate_component(component: int):
+    """interpolate_component for the velocity component ``component``, the axis a compile-time constant (grid.py, PER_AXIS)."""
+
+    @wp.kernel(name=f"interpolate_component_{component}")
+    def interpolate_component(
+        grid: Grid,
+        delta_kind: int,
+        wall_omega: wp.array(dtype=wp.float32),
+        velocity: Array3,
+        marker_position: wp.array(dtype=wp.vec3d),
+        # outputs
+        marker_velocity: wp.array(dtype=wp.vec3),
+    ):
+        """Component ``axis`` of U(X_m) = sum_q u_q delta_h(x_q - X_m) h^3 into marker_velocity[m]
+        (the other components are left as they are: launch once per component)."""
+        axis = wp.static(component)  # a compile-time constant: the branches on it fold away
+        m = wp.tid()
+        i0, j0, k0, wx, wy, wz = delta_support(grid, delta_kind, axis, marker_position[m])
+        width = delta_width(delta_kind)
+        shape = location_shape(grid.shape, axis)
+        acc = float(0.0)
+        for a in range(width):
+            for b in range(width):
+                for c in range(width):
+                    q = wp.vec3i(i0 + a, j0 + b, k0 + c)
+                    weight = delta_weight(wx, wy, wz, a, b, c)
+                    if in_array(shape, q):
+                        acc += weight * velocity[q[0], q[1], q[2]]
+                    else:
+                        mq, sign = mirror_face(grid.shape, axis, q)
+                        acc += weight * (ghost_wall_term(grid, wall_omega, axis, q, mq) + sign * velocity[mq[0], mq[1], mq[2]])
+        result = marker_velocity[m]
+        result[axis] = acc
+        marker_velocity[m] = result
+
+    return interpolate_component
+
+
+interpolate_component = tuple(make_interpolate_component(component) for component in range(3))
+"""One kernel per velocity component (make_interpolate_component); launch interpolate_component[axis]."""
 
 
 @wp.kernel
@@ -722,40 +758,46 @@ SPREAD_MODULE = "warp_tumbler.kernels.ibm_spread"
 wp.set_module_options({"enable_backward": False}, module=SPREAD_MODULE)
 
 
-@wp.kernel(module=SPREAD_MODULE)
-def spread_component(
-    axis: int,
-    grid: Grid,
-    delta_kind: int,
-    marker_position: wp.array(dtype=wp.vec3d),
-    marker_force: wp.array(dtype=wp.vec3),
-    marker_weight: wp.array(dtype=wp.float32),
-    fluid_only: int,
-    solid_fraction: Array3,
-    # outputs
-    force: Array3,
-):
-    """force_q += F_m[axis] delta_h(x_q - X_m) dV_m on the ``axis``-faces [N/m^3] (atomics), ghost
-    shares folded onto their mirror faces (the adjoint of interpolate_component). With
-    ``fluid_only`` each share is multiplied by 1 - alpha_q (the straddling-cell rule: the markers
-    drive only the fluid part of a face; the volume force drives the solid part)."""
-    m = wp.tid()
-    t = index_coordinate(grid, axis, marker_position[m])
-    i0, wx = delta_stencil(delta_kind, t[0])
-    j0, wy = delta_stencil(delta_kind, t[1])
-    k0, wz = delta_stencil(delta_kind, t[2])
-    width = delta_width(delta_kind)
-    h = grid.spacing
-    amount = marker_force[m][axis] * marker_weight[m] / (h * h * h)
-    for a in range(width):
-        for b in range(width):
-            for c in range(width):
-                mq, sign = mirror_face(grid.shape, axis, wp.vec3i(i0 + a, j0 + b, k0 + c))
-                share = sign * delta_weight(wx, wy, wz, a, b, c) * amount
-                if fluid_only != 0:
-                    share *= 1.0 - solid_fraction[mq[0], mq[1], mq[2]]
-                if share != 0.0:
-                    wp.atomic_add(force, mq[0], mq[1], mq[2], share)
+def make_spread_component(component: int):
+    """spread_component for the velocity component ``component``, the axis a compile-time constant (grid.py, PER_AXIS)."""
+
+    @wp.kernel(name=f"spread_component_{component}", module=SPREAD_MODULE)
+    def spread_component(
+        grid: Grid,
+        delta_kind: int,
+        marker_position: wp.array(dtype=wp.vec3d),
+        marker_force: wp.array(dtype=wp.vec3),
+        marker_weight: wp.array(dtype=wp.float32),
+        fluid_only: int,
+        solid_fraction: Array3,
+        # outputs
+        force: Array3,
+    ):
+        """force_q += F_m[axis] delta_h(x_q - X_m) dV_m on the ``axis``-faces [N/m^3] (atomics), ghost
+        shares folded onto their mirror faces (the adjoint of interpolate_component). With
+        ``fluid_only`` each share is multiplied by 1 - alpha_q (the straddling-cell rule: the markers
+        drive only the fluid part of a face; the volume force drives the solid part)."""
+        axis = wp.static(component)  # a compile-time constant: the branches on it fold away
+        m = wp.tid()
+        i0, j0, k0, wx, wy, wz = delta_support(grid, delta_kind, axis, marker_position[m])
+        width = delta_width(delta_kind)
+        h = grid.spacing
+        amount = marker_force[m][axis] * marker_weight[m] / (h * h * h)
+        for a in range(width):
+            for b in range(width):
+                for c in range(width):
+                    mq, sign = mirror_face(grid.shape, axis, wp.vec3i(i0 + a, j0 + b, k0 + c))
+                    share = sign * delta_weight(wx, wy, wz, a, b, c) * amount
+                    if fluid_only != 0:
+                        share *= 1.0 - solid_fraction[mq[0], mq[1], mq[2]]
+                    if share != 0.0:
+                        wp.atomic_add(force, mq[0], mq[1], mq[2], share)
+
+    return spread_component
+
+
+spread_component = tuple(make_spread_component(component) for component in range(3))
+"""One kernel per velocity component (make_spread_component); launch spread_component[axis]."""
 
 
 @wp.kernel

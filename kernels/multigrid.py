@@ -543,9 +543,9 @@ def block_copy(source: wp.uint64, destination: wp.uint64, count: int, lane: int,
 
 SHARED_BLOCK_LANES = 384
 """Default threads of the shared layout's block on CUDA. Its kernel is compiled with launch bounds
-equal to its lanes; ptxas (sm_90) then gives it 168 registers and no spills at 384 lanes, 254 at
-256, while at 512 lanes (128 registers) the block V-cycle spilled ~50 values per thread, the
-partial sums of the restriction's unrolled 4x4x4 gather among them."""
+equal to its lanes. Chosen in session 9, when ptxas (sm_90) gave the block code of then 168 registers
+and no spills at 384 lanes and spilled at 512; with session 10's flat kernels 256, 384 and 512 lanes
+cost the same to 2% on the H100 (docs/BENCHMARKS.md, liquid solver, session 10)."""
 
 
 def make_shared_coarse_vcycle(floats: int, lanes: int):

@@ -12,6 +12,7 @@ import pytest
 import warp as wp
 
 from test_liquid import liquid_scene
+from warp_tumbler import determinism
 from warp_tumbler.config import ConfigError, config_from_dict
 from warp_tumbler.drag import TowedSphere
 from warp_tumbler.kernels import coupling as ck
@@ -54,8 +55,21 @@ def test_one_pass_is_the_single_direct_forcing_bit_for_bit(device):
     """passes = 1 (the default) is the one documented pass (markers.py's module doc) built from the
     ImmersedBoundary primitives: interpolate, F_m = rho_f (U_target - U(X_m))/dt, spread on the
     fluid share, apply; the reaction F_m dV_m times the landed share. Exactly equal arrays, after
-    a few steps so the liquid moves (the change kept default behaviour bit for bit; on the CPU the
-    atomics of one launch add in a fixed order)."""
+    a few steps so the liquid moves (the change kept default behaviour bit for bit). On the CPU the
+    atomics of one launch add in a fixed order; on CUDA the float atomics of spreading and the
+    volume force add in arrival order, so there the liquid kernels run in Warp's run-to-run
+    deterministic mode for this test (warp_tumbler/determinism.py)."""
+    if wp.get_device(device).is_cuda:
+        determinism.enable_deterministic("run_to_run")
+        try:
+            _one_pass_bit_for_bit(device)
+        finally:
+            determinism.enable_deterministic("off")
+    else:
+        _one_pass_bit_for_bit(device)
+
+
+def _one_pass_bit_for_bit(device):
     sims = [towed(device, 1) for _ in range(2)]
     for sim in sims:
         sim.stepper.advance(2)

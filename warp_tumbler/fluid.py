@@ -675,10 +675,9 @@ class FluidSolver:
         u, v, w = state_in.velocity.components
         for axis in range(3):
             wp.launch(
-                gk.advance_momentum,
+                gk.advance_momentum[axis],
                 dim=grid.face_shape(axis),
                 inputs=[
-                    axis,
                     self._grid,
                     float(dt),
                     self._gravity,
@@ -723,9 +722,9 @@ class FluidSolver:
         n = wp.vec3i(*grid.shape)
         for axis in range(3):
             wp.launch(
-                gk.correct_velocity,
+                gk.correct_velocity[axis],
                 dim=grid.face_shape(axis),
-                inputs=[axis, n, h, float(dt), state_out.pressure_increment, self.pressure.beta[axis], state_out.velocity.components[axis]],
+                inputs=[n, h, float(dt), state_out.pressure_increment, self.pressure.beta[axis], state_out.velocity.components[axis]],
                 device=dev,
             )
 

@@ -478,9 +478,9 @@ class ImmersedBoundary:
             return
         for axis in range(3):
             wp.launch(
-                ibm.add_volume_force,
+                ibm.add_volume_force[axis],
                 dim=(self.sphere_count, self.box_entries),
-                inputs=[axis, self._grid, self.rule, float(dt), position, radius, sphere_velocity, sphere_angular_velocity, density,
+                inputs=[self._grid, self.rule, float(dt), position, radius, sphere_velocity, sphere_angular_velocity, density,
                         self.overlap_divisor.components[axis], velocity.components[axis], self.near_surface,
                         force.components[axis]],
                 device=self.device,
@@ -493,9 +493,9 @@ class ImmersedBoundary:
         n = wp.vec3i(*self.grid.shape)
         for axis in range(3):
             wp.launch(
-                ibm.apply_face_force,
+                ibm.apply_face_force[axis],
                 dim=self.grid.face_shape(axis),
-                inputs=[axis, n, float(dt), density, force.components[axis], velocity.components[axis]],
+                inputs=[n, float(dt), density, force.components[axis], velocity.components[axis]],
                 device=self.device,
             )
 
@@ -564,9 +564,9 @@ class ImmersedBoundary:
         omega = self.wall_omega if wall_omega is None else wall_omega
         for axis in range(3):
             wp.launch(
-                ibm.interpolate_component,
+                ibm.interpolate_component[axis],
                 dim=markers.count,
-                inputs=[axis, self._grid, self._delta, omega, velocity.components[axis], markers.position, markers.velocity],
+                inputs=[self._grid, self._delta, omega, velocity.components[axis], markers.position, markers.velocity],
                 device=self.device,
             )
 
@@ -587,9 +587,9 @@ class ImmersedBoundary:
         False gives the plain adjoint of ``interpolate``."""
         for axis in range(3):
             wp.launch(
-                ibm.spread_component,
+                ibm.spread_component[axis],
                 dim=markers.count,
-                inputs=[axis, self._grid, self._delta, markers.position, markers.force, markers.weight, int(fluid_only),
+                inputs=[self._grid, self._delta, markers.position, markers.force, markers.weight, int(fluid_only),
                         self.solid_fraction.components[axis], force.components[axis]],
                 device=self.device,
             )
