@@ -89,7 +89,7 @@ def coarsen_coefficients(
 
 
 # Every cell function below indexes flat (C-order) arrays through pressure.Stencil: one base index
-# and constant offsets (docs/BENCHMARKS.md, session 10: 2x faster sweeps and 2.8x faster restriction
+# and constant offsets (docs/BENCHMARKS.md, session 10: 2x faster sweeps and 2.2-2.6x faster restriction
 # on the H100 than 3D indexing, the same bits). A smoothing or residual kernel runs one thread per
 # pair of cells k = 2 kh, 2 kh + 1 of a column, one of each colour: a half sweep updates only its
 # own colour's cell of the pair (``colour_cell``).
@@ -223,7 +223,7 @@ def restriction_weights(coarse: int, fine_count: int, coarse_count: int) -> wp.v
 def restriction(r_fine: Flat, fine_shape: wp.vec3i, mean: float, coarse_shape: wp.vec3i, I: int, J: int, K: int) -> float:
     """(R (r_fine - mean)) at coarse cell (I, J, K), R = P^T / 8: a 4x4x4 gather over fine cells
     2I-1 .. 2I+2. Taps outside the array have weight 0 and read a clamped (finite) cell, so the loop
-    has no branch (2.8x faster on the H100 than skipping them, the same bits)."""
+    has no branch (2.2-2.6x faster on the H100 than skipping them, the same bits)."""
     wi = restriction_weights(I, fine_shape[0], coarse_shape[0])
     wj = restriction_weights(J, fine_shape[1], coarse_shape[1])
     wk = restriction_weights(K, fine_shape[2], coarse_shape[2])
