@@ -4,7 +4,7 @@
 #   dem          air_5rpm in each substep layout, air_20rpm
 #   dem_mid      mid-sized drums, lanes vs one thread per sphere (where the lanes stop paying)
 #   dem_large    100k and 1M spheres
-#   pressure     bench_pressure solves + profile (fused and separate MG layouts on the same card)
+#   pressure     bench_pressure solves + profile (shared and separate MG layouts on the same card)
 #   snapshots    air_5rpm recorded through `simulate`, synchronous vs asynchronous read-out
 #   repeat       test_liquid_tiny twice synchronous and once asynchronous: what differs run to run (readout_repeat.py)
 #   repeat_det   the same with --deterministic (Warp's deterministic liquid kernels): nothing should differ
