@@ -214,11 +214,10 @@ def multigrid_layout_cost(grid: FluidGrid, options: PressureOptions | None = Non
     # 1 + 2 x coarsest_sweeps half sweeps; the load
     block_phases = (4 * sweeps + 3) * (block_levels - 1) + 3 + 2 * options.coarsest_sweeps + 1 if block_levels else 0
     block_bytes = 0
-    # CG: update_direction (z, p -> p) 12, apply (p, 3 beta -> q) 20, update_solution 40 (r.z comes
-    # with the finest level's last half sweep, smooth_red_black_dot: no pass of its own); nodes:
-    # those three, replace_residual, iterate_scalars and the three one-block sums of the partials
-    # that a kernel reads next (r.z, p.Ap, r.r: kernels/pressure.py, PARTIALS)
-    cg_bytes, cg_nodes = 72, 8
+    # CG: dot_rz 8, update_direction (z, p -> p) 12, apply (p, 3 beta -> q) 20, update_solution 40;
+    # nodes: those four, replace_residual, iterate_scalars and the three one-block sums of the
+    # partials that a kernel reads next (r.z, p.Ap, r.r: kernels/pressure.py, PARTIALS)
+    cg_bytes, cg_nodes = 80, 9
     # 2S + 2S half sweeps (the first from zero: no x read), residual (x, b, 3 beta -> r) 24,
     # restriction (r) 4, prolongation (x r/w) 8
     level_bytes = 4 * sweeps * sweep_bytes - 4 + 24 + 4 + 8
@@ -486,7 +485,7 @@ def bench_anatomy(args):
         if options == dict(multigrid_layout="separate", smoothing_sweeps=1):  # per level: the same for every layout
             levels = solver._levels
             for index, level in enumerate(levels):
-                pairs = level.pairs
+                pairs = math.prod(level.shape[:2]) * ((level.shape[2] + 1) // 2)
                 row = dict(empty=graph_us(device, lambda: wp.launch(_empty, dim=pairs, inputs=[level.flat_x], device=device)),
                            half_sweep=graph_us(device, lambda: solver._smooth(level, 0, False)),
                            half_sweep_from_zero=graph_us(device, lambda: solver._smooth(level, 0, True)))
@@ -498,7 +497,7 @@ def bench_anatomy(args):
                         mgk.restrict_residual, dim=math.prod(coarse.shape), inputs=[int(index == 0), solver._scalars, level.n, coarse.n, level.flat_r, coarse.flat_b],
                         device=device))
                     row["prolong_add"] = graph_us(device, lambda: wp.launch(
-                        mgk.prolong_add, dim=level.pairs, inputs=[level.n, coarse.n, coarse.flat_x, level.flat_x], device=device))
+                        mgk.prolong_add, dim=math.prod(level.shape), inputs=[level.n, coarse.n, coarse.flat_x, level.flat_x], device=device))
                 else:
                     row["solve_coarsest"] = graph_us(device, solver._coarse_end)
                 rows[f"level {index} {level.shape}"] = {k: round(v, 2) for k, v in row.items()}
@@ -511,8 +510,7 @@ def bench_anatomy(args):
                 replace_residual_idle=graph_us(device, lambda: solver._reduce(
                     pk.replace_residual, [solver._n, 0, 0.0, *solver._flat_beta, solver._flat_rhs, solver._solution, None, solver._scalars, solver._partials,
                                           solver._flat_r])),
-                last_half_sweep_with_rz=graph_us(dev, lambda: solver._reduce(  # the finest level's, in place of a half sweep
-                    mgk.smooth_red_black_dot, [levels[0].n, 0, *levels[0].flat_beta, levels[0].flat_b, levels[0].flat_x, solver._partials])),
+                dot_rz=graph_us(dev, lambda: solver._reduce(pk.dot_rz, [n, r, z, solver._partials])),
                 sum_partials=graph_us(dev, lambda: solver._finish(pk.S_RZ)),
                 update_direction=graph_us(dev, lambda: wp.launch(pk.update_direction, dim=grid.cell_count, inputs=[0, r, z, None, solver._scalars, p], device=dev)),
                 apply_operator_dot=graph_us(dev, lambda: solver._reduce(pk.apply_operator_dot, [n, *beta, p, solver._partials, q])),

@@ -40,7 +40,7 @@ import math
 
 import warp as wp
 
-from .pressure import S_MEAN_R, S_RZ, Flat, Stencil, apply_poisson, block_sum, cell_of, diagonal, stencil
+from .pressure import S_MEAN_R, Flat, Stencil, apply_poisson, cell_of, diagonal, stencil
 
 wp.set_module_options({"enable_backward": False})
 
@@ -182,29 +182,6 @@ def smooth_red_black(n: wp.vec3i, colour: int, from_zero: int, beta_x: Flat, bet
 
 
 @wp.kernel
-def smooth_red_black_dot(
-    stride: int, n: wp.vec3i, colour: int, beta_x: Flat, beta_y: Flat, beta_z: Flat, b: Flat, x: Flat, partials: wp.array2d(dtype=wp.float64)
-):
-    """The finest level's last half sweep (b = CG's r, x = z) and, in the same pass,
-    partials[S_RZ, block] = the block's r.z (pressure.py, PARTIALS): after its update a thread adds
-    r z at both cells of its pair, k ascending (the other colour's z is final already). Saves CG's
-    dot_rz pass and node. Launched tiled with a grid stride over the pairs."""
-    block, lane = wp.tid()
-    value = wp.float64(0.0)
-    for pair in range(block * wp.block_dim() + lane, pair_count(n), stride):
-        half_sweep_pair(n, colour, 0, beta_x, beta_y, beta_z, b, x, pair)
-        c = colour_cell(pair, n, colour)
-        k0 = wp.min(c[2], c[3])
-        column = (c[0] * n[1] + c[1]) * n[2]
-        for s in range(2):
-            if k0 + s < n[2]:
-                value += wp.float64(b[column + k0 + s]) * wp.float64(x[column + k0 + s])
-    total = block_sum(value)
-    if lane == 0:
-        partials[S_RZ, block] = total
-
-
-@wp.kernel
 def residual_after_black(n: wp.vec3i, beta_x: Flat, beta_y: Flat, beta_z: Flat, b: Flat, x: Flat, r: Flat):
     """r = b - A x after a black half sweep (residual_pair). Launched over pair_count(n)."""
     residual_pair(n, beta_x, beta_y, beta_z, b, x, r, wp.tid())
@@ -291,26 +268,16 @@ def prolongation(x_coarse: Flat, coarse_shape: wp.vec3i, i: int, j: int, k: int)
 
 
 @wp.func
-def prolong_add_pair(fine_shape: wp.vec3i, coarse_shape: wp.vec3i, x_coarse: Flat, x_fine: Flat, pair: int):
-    """x_fine += P x_coarse at both cells of pair ``pair`` (fine k = 2 kh, 2 kh + 1, which share
-    the coarse cell kh along k): both values are formed before either is stored, so the coarse
-    values they share are loaded once, and the pair's index is decoded once for two cells."""
-    c = colour_cell(pair, fine_shape, 0)
-    k0 = wp.min(c[2], c[3])
-    column = (c[0] * fine_shape[1] + c[1]) * fine_shape[2]
-    low = prolongation(x_coarse, coarse_shape, c[0], c[1], k0)
-    high = float(0.0)
-    if k0 + 1 < fine_shape[2]:
-        high = prolongation(x_coarse, coarse_shape, c[0], c[1], k0 + 1)
-        x_fine[column + k0 + 1] = x_fine[column + k0 + 1] + high
-    x_fine[column + k0] = x_fine[column + k0] + low
+def prolong_add_cell(fine_shape: wp.vec3i, coarse_shape: wp.vec3i, x_coarse: Flat, x_fine: Flat, index: int):
+    """x_fine += P x_coarse at the fine cell of linear index ``index``."""
+    c = cell_of(index, fine_shape)
+    x_fine[index] = x_fine[index] + prolongation(x_coarse, coarse_shape, c[0], c[1], c[2])
 
 
 @wp.kernel
 def prolong_add(fine_shape: wp.vec3i, coarse_shape: wp.vec3i, x_coarse: Flat, x_fine: Flat):
-    """x_fine += P x_coarse (trilinear, 8 coarse neighbours per fine cell). Launched over
-    pair_count(fine_shape)."""
-    prolong_add_pair(fine_shape, coarse_shape, x_coarse, x_fine, wp.tid())
+    """x_fine += P x_coarse (trilinear, 8 coarse neighbours). Launched over the fine cells."""
+    prolong_add_cell(fine_shape, coarse_shape, x_coarse, x_fine, wp.tid())
 
 
 @wp.func
@@ -519,8 +486,8 @@ def block_prolong_add(base: wp.uint64, layout: LevelLayout, coarse_layout: Level
     x_fine = packed_level(base, layout).x
     x_coarse = packed_level(base, coarse_layout).x
     n = layout.shape
-    for pair in range(lane, pair_count(n), lanes):
-        prolong_add_pair(n, coarse_layout.shape, x_coarse, x_fine, pair)
+    for index in range(lane, n[0] * n[1] * n[2], lanes):
+        prolong_add_cell(n, coarse_layout.shape, x_coarse, x_fine, index)
     block_barrier()
 
 

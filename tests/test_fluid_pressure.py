@@ -160,7 +160,7 @@ def test_residual_after_black_sweep_is_the_residual(device):
     level.x.assign(rng.standard_normal(shape).astype(np.float32))
     solver._smooth(level, 0, from_zero=False)
     solver._smooth(level, 1, from_zero=False)
-    wp.launch(mgk.residual_after_black, dim=level.pairs,
+    wp.launch(mgk.residual_after_black, dim=math.prod(shape[:2]) * ((shape[2] + 1) // 2),
               inputs=[level.n, *level.flat_beta, level.flat_b, level.flat_x, level.flat_r], device=device)
     r = level.r.numpy().astype(np.float64)
     exact = b - apply_pressure_operator(level.x.numpy(), rho)

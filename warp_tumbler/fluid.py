@@ -309,7 +309,6 @@ class _Level:
     def __post_init__(self):
         # the flat views the kernels take, made once (the 3D arrays stay for the host side)
         self.n = wp.vec3i(*self.shape)
-        self.pairs = self.shape[0] * self.shape[1] * ((self.shape[2] + 1) // 2)  # threads of a pass over pairs of cells (multigrid.pair_count)
         self.flat_beta = tuple(flat(a) for a in self.beta)
         self.flat_x, self.flat_b, self.flat_r = flat(self.x), flat(self.b), flat(self.r)
 
@@ -460,7 +459,8 @@ class PressureSolver:
     # -- preconditioner --
 
     def _smooth(self, level: _Level, colour: int, from_zero: bool) -> None:
-        wp.launch(mgk.smooth_red_black, dim=level.pairs, inputs=[level.n, colour, int(from_zero), *level.flat_beta, level.flat_b, level.flat_x],
+        nx, ny, nz = level.shape
+        wp.launch(mgk.smooth_red_black, dim=nx * ny * ((nz + 1) // 2), inputs=[level.n, colour, int(from_zero), *level.flat_beta, level.flat_b, level.flat_x],
                   device=self.device)
 
     @property
@@ -489,19 +489,17 @@ class PressureSolver:
             for sweep in range(sweeps):
                 self._smooth(fine, 0, from_zero=sweep == 0)
                 self._smooth(fine, 1, from_zero=False)
-            wp.launch(mgk.residual_after_black, dim=fine.pairs, inputs=[fine.n, *fine.flat_beta, fine.flat_b, fine.flat_x, fine.flat_r], device=dev)
+            nx, ny, nz = fine.shape
+            wp.launch(mgk.residual_after_black, dim=nx * ny * ((nz + 1) // 2), inputs=[fine.n, *fine.flat_beta, fine.flat_b, fine.flat_x, fine.flat_r], device=dev)
             wp.launch(mgk.restrict_residual, dim=math.prod(coarse.shape), inputs=[int(index == 0), self._scalars, fine.n, coarse.n, fine.flat_r, coarse.flat_b],
                       device=dev)
         self._coarse_end()
         for index in reversed(range(self._own_kernel_levels)):
             fine, coarse = levels[index], levels[index + 1]
-            wp.launch(mgk.prolong_add, dim=fine.pairs, inputs=[fine.n, coarse.n, coarse.flat_x, fine.flat_x], device=dev)
-            for sweep in range(sweeps):
+            wp.launch(mgk.prolong_add, dim=math.prod(fine.shape), inputs=[fine.n, coarse.n, coarse.flat_x, fine.flat_x], device=dev)
+            for _ in range(sweeps):
                 self._smooth(fine, 1, from_zero=False)
-                if index == 0 and sweep == sweeps - 1:  # the last half sweep of z also reduces r.z for CG
-                    self._reduce(mgk.smooth_red_black_dot, [fine.n, 0, *fine.flat_beta, fine.flat_b, fine.flat_x, self._partials])
-                else:
-                    self._smooth(fine, 0, from_zero=False)
+                self._smooth(fine, 0, from_zero=False)
 
     def apply_preconditioner(self, *, residual: wp.array, result: wp.array) -> None:
         """result = M residual with M one multigrid V-cycle. Uses the solver's work arrays; for tests
@@ -534,9 +532,8 @@ class PressureSolver:
         jacobi = int(self._jacobi)
         r, p, q, z, diag_inv, beta = self._flat_r, self._flat_p, self._flat_q, self._flat_z, self._flat_diag_inv, self._flat_beta
         if not self._jacobi:
-            self._vcycle()  # its last half sweep on the finest level leaves r.z in the partials
-            if self._own_kernel_levels == 0:  # a one-level hierarchy: the coarsest solve is all of it
-                self._reduce(pk.dot_rz, [n, r, z, self._partials])
+            self._vcycle()
+            self._reduce(pk.dot_rz, [n, r, z, self._partials])
             self._finish(pk.S_RZ)  # read by update_direction and update_solution (Jacobi's r.z: iterate_scalars)
         wp.launch(pk.update_direction, dim=self.grid.cell_count, inputs=[jacobi, r, z, diag_inv, self._scalars, p], device=self.device)
         self._reduce(pk.apply_operator_dot, [n, *beta, p, self._partials, q])
