@@ -31,7 +31,7 @@ import time
 import numpy as np
 import warp as wp
 
-from bench_common import emit  # noqa: E402  (a sibling script module)
+from bench_common import emit, replay  # noqa: E402  (a sibling script module)
 
 from warp_tumbler.fluid import FaceField, FluidGrid, FluidModel, FluidSolver, PressureOptions
 
@@ -51,16 +51,6 @@ def timed(device, fn, repeats: int) -> float:
         fn()
     wp.synchronize_device(device)
     return (time.perf_counter() - t0) / repeats
-
-
-def replay(device, body):
-    """A callable that replays ``body`` captured as a graph (CUDA), or runs it (CPU)."""
-    if not device.is_cuda:
-        return body
-    with wp.ScopedCapture(device) as capture:
-        body()
-    graph = capture.graph
-    return lambda: wp.capture_launch(graph)
 
 
 def bench_seed(args):

@@ -42,7 +42,7 @@ import time
 import numpy as np
 import warp as wp
 
-from bench_common import emit  # noqa: E402  (a sibling script module)
+from bench_common import emit, replay  # noqa: E402  (a sibling script module)
 
 from warp_tumbler.fluid import FluidGrid, FluidModel, FluidSolver, PressureOptions, PressureSolver
 from warp_tumbler.kernels import multigrid as mgk
@@ -440,21 +440,16 @@ def bench_profile(args):
 def graph_us(device, fn, repeats: int = 50, replays: int = 10) -> float:
     """us per call of ``fn`` (its launches) inside a captured graph of ``repeats`` calls, replayed
     ``replays`` times; on the CPU the eager time of a call (after a first one that compiles)."""
-    if device.is_cuda:
-        with wp.ScopedCapture(device) as cap:
-            for _ in range(repeats):
-                fn()
-        wp.capture_launch(cap.graph)
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        for _ in range(replays):
-            wp.capture_launch(cap.graph)
-        wp.synchronize_device(device)
-        return 1e6 * (time.perf_counter() - t0) / (replays * repeats)
-    fn()
+    if not device.is_cuda:
+        repeats = replays = 1
+    run = replay(device, lambda: [fn() for _ in range(repeats)])
+    run()
+    wp.synchronize_device(device)
     t0 = time.perf_counter()
-    fn()
-    return 1e6 * (time.perf_counter() - t0)
+    for _ in range(replays):
+        run()
+    wp.synchronize_device(device)
+    return 1e6 * (time.perf_counter() - t0) / (replays * repeats)
 
 
 @wp.kernel

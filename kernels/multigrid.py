@@ -40,7 +40,7 @@ import math
 
 import warp as wp
 
-from .pressure import S_MEAN_R, Flat, Stencil, apply_poisson, cell_of, diagonal, stencil
+from .pressure import S_MEAN_R, Flat, Stencil, apply_poisson, cell_index, cell_of, diagonal, stencil
 
 wp.set_module_options({"enable_backward": False})
 
@@ -150,7 +150,7 @@ def half_sweep_pair(n: wp.vec3i, colour: int, from_zero: int, beta_x: Flat, beta
     other cell zeroed."""
     c = colour_cell(pair, n, colour)
     if from_zero != 0 and c[3] < n[2]:
-        x[(c[0] * n[1] + c[1]) * n[2] + c[3]] = 0.0
+        x[cell_index(n, c[0], c[1], c[3])] = 0.0
     if c[2] < n[2]:
         s = stencil(n, c[0], c[1], c[2])
         if from_zero != 0:
@@ -168,7 +168,7 @@ def residual_pair(n: wp.vec3i, beta_x: Flat, beta_y: Flat, beta_z: Flat, b: Flat
     open faces would keep b there; the hierarchy has none (the coarsest level is 2 x 2 x 1)."""
     c = colour_cell(pair, n, 0)
     if c[3] < n[2]:
-        r[(c[0] * n[1] + c[1]) * n[2] + c[3]] = 0.0
+        r[cell_index(n, c[0], c[1], c[3])] = 0.0
     if c[2] < n[2]:
         s = stencil(n, c[0], c[1], c[2])
         r[s.cell] = b[s.cell] - float(apply_poisson(x, beta_x, beta_y, beta_z, s))
@@ -263,7 +263,7 @@ def prolongation(x_coarse: Flat, coarse_shape: wp.vec3i, i: int, j: int, k: int)
     for a in range(2):
         for b in range(2):
             for c in range(2):
-                s += weights[a] * weights[b] * weights[c] * x_coarse[(ci[a] * coarse_shape[1] + cj[b]) * coarse_shape[2] + ck[c]]
+                s += weights[a] * weights[b] * weights[c] * x_coarse[cell_index(coarse_shape, ci[a], cj[b], ck[c])]
     return s
 
 

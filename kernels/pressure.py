@@ -124,11 +124,17 @@ class Stencil:
 
 
 @wp.func
+def cell_index(n: wp.vec3i, i: int, j: int, k: int) -> int:
+    """C-order linear index of cell (i, j, k) of an ``n`` grid (the inverse of cell_of)."""
+    return (i * n[1] + j) * n[2] + k
+
+
+@wp.func
 def stencil(n: wp.vec3i, i: int, j: int, k: int) -> Stencil:
     """The Stencil of cell (i, j, k) of an ``n`` grid."""
     plane = n[1] * n[2]
     last = n[0] * plane - 1
-    c = i * plane + j * n[2] + k
+    c = cell_index(n, i, j, k)
     s = Stencil()
     s.cell = c
     s.west = wp.max(c - plane, 0)
