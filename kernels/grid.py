@@ -52,6 +52,7 @@ wp.set_module_options({"enable_backward": False})
 
 SCHEME_EULER = wp.constant(0)
 SCHEME_AB2 = wp.constant(1)
+SCHEME_RK3 = wp.constant(2)
 
 Array3 = wp.array3d(dtype=wp.float32)
 
@@ -248,6 +249,9 @@ def make_advance_momentum(component: int):
         dt: float,
         gravity: wp.vec3,
         scheme: int,
+        weight_current: float,
+        weight_previous: float,
+        span: float,
         u: Array3,
         v: Array3,
         w: Array3,
@@ -265,7 +269,10 @@ def make_advance_momentum(component: int):
         tendency_out: Array3,
     ):
         """Provisional velocity u~ of component ``axis`` (launched over its face array):
-        rho^{n+1} u~ = rho^n u^n + dt (G* - grad p^n + force); ``force`` [N/m^3] is read if ``has_force``."""
+        rho^{k+1} u~ = rho^k u^k + dt (a G^k + b G^{k-1} - c grad p^k), G including ``force``
+        [N/m^3] if ``has_force``; (a, b, c) = (weight_current, weight_previous, span), the stage's
+        weights (fluid.STAGES). AB2 takes (1, 0) until the state holds a G (its first step is Euler).
+        Euler stores no G; AB2 and RK3 store G^k in tendency_out."""
         axis = wp.static(component)  # a compile-time constant: the branches on it fold away
         i, j, k = wp.tid()
         q = wp.vec3i(i, j, k)
@@ -274,14 +281,19 @@ def make_advance_momentum(component: int):
             velocity_out[i, j, k] = 0.0
             return
         g = momentum_tendency(u, v, w, rho, mu, grid, wall_omega, gravity, axis, q)
+        if has_force != 0:
+            g += force[i, j, k]
         explicit = g
-        if scheme == SCHEME_AB2:
+        if scheme != SCHEME_EULER:
             tendency_out[i, j, k] = g
             if has_tendency_prev[0] != 0:
-                explicit = 1.5 * g - 0.5 * tendency_prev[i, j, k]
-        explicit -= grad_face(pressure, axis, q, grid.spacing)
-        if has_force != 0:
-            explicit += force[i, j, k]
+                explicit = weight_current * g + weight_previous * tendency_prev[i, j, k]
+            elif scheme == SCHEME_RK3:
+                explicit = weight_current * g
+        pressure_gradient = grad_face(pressure, axis, q, grid.spacing)
+        if scheme == SCHEME_RK3:  # a stage advances span * dt of the pressure's impulse
+            pressure_gradient = span * pressure_gradient
+        explicit -= pressure_gradient
         momentum = interp_face(rho, n, axis, q) * face_value(u, v, w, axis, q) + dt * explicit
         velocity_out[i, j, k] = momentum / interp_face(rho_next, n, axis, q)
 
@@ -338,13 +350,20 @@ EXTREMA_COUNT = 5
 
 # slots of the float32 limits record written by stability_limits
 LIM_DT_CFL = wp.constant(0)  # C h / max(|u|+|v|+|w|) [s]
-LIM_DT_VISCOUS = wp.constant(1)  # rho_min h^2 / (6 mu_max) [s]
-LIM_DT_ADVECTION = wp.constant(2)  # 2 / max over cells of (1 - alpha) |u|^2 / nu [s]
+LIM_DT_VISCOUS = wp.constant(1)  # R rho_min h^2 / (12 mu_max) [s]: Euler h^2 / (6 nu)
+LIM_DT_ADVECTION = wp.constant(2)  # Euler, AB2: 2 / max over cells of (1 - alpha) |u|^2 / nu; RK3: the diamond [s]
 LIM_WORST_RATIO = wp.constant(3)  # largest dt / limit seen since the record was reset (sticky)
 LIM_VIOLATIONS = wp.constant(4)  # number of checks that found dt above a limit (sticky)
 LIM_NONFINITE = wp.constant(5)  # number of checks that found a NaN or Inf (sticky)
 LIMITS_COUNT = 6
 
+# Where each scheme's stability region (amplification |g(z)| <= 1, z = lambda dt) meets the real and
+# the imaginary axis. Central differences on the staggered grid put the eigenvalues of advection in
+# |Im z| <= dt sum|u_i| / h and those of viscosity in -12 nu dt / h^2 <= Re z <= 0 (3D).
+REAL_EXTENT_EULER = wp.constant(2.0)  # |1 + z| <= 1
+REAL_EXTENT_AB2 = wp.constant(1.0)  # z = -1: the root -1 of xi^2 - (1 + 3z/2) xi + z/2
+REAL_EXTENT_RK3 = wp.constant(2.5127453266183286)  # 1 + z + z^2/2 + z^3/6 = -1
+IMAGINARY_EXTENT_RK3 = wp.constant(1.7320508075688772)  # sqrt(3): |g(iy)|^2 = 1 - y^4/12 + y^6/36
 BIG = wp.constant(3.0e38)
 
 
@@ -423,17 +442,35 @@ def reset_extrema(extrema: wp.array(dtype=wp.float32)):
 
 
 @wp.kernel
-def stability_limits(h: float, dt: float, cfl: float, extrema: wp.array(dtype=wp.float32), limits: wp.array(dtype=wp.float32)):
-    """One thread: the three explicit limits from the extrema, the sticky worst dt/limit and the
-    violation count; then resets the extrema for the next check."""
+def stability_limits(h: float, dt: float, cfl: float, scheme: int, extrema: wp.array(dtype=wp.float32),
+                     limits: wp.array(dtype=wp.float32)):
+    """One thread: the scheme's explicit limits from the extrema, the sticky worst dt/limit and the
+    violation count; then resets the extrema for the next check.
+
+    Euler and AB2 (no imaginary extent) need viscosity to damp central advection: dt <= 2 nu / |u|^2
+    (von Neumann for Euler). RK3 contains the diamond with corners i sqrt(3) and -2.513 (its edge has
+    |g| <= 1, so every rectangle of eigenvalues whose corner lies on it), so its advection slot holds
+    dt <= 1 / (S / (sqrt(3) h) + 12 nu / (2.513 h^2)), advection and viscosity together."""
+    speed_sum = extrema[EXT_SPEED_SUM]
     dt_cfl = BIG
-    if extrema[EXT_SPEED_SUM] > 0.0:
-        dt_cfl = cfl * h / extrema[EXT_SPEED_SUM]
+    if speed_sum > 0.0:
+        dt_cfl = cfl * h / speed_sum
     dt_viscous = BIG
     if extrema[EXT_MU_MAX] > 0.0:
-        dt_viscous = extrema[EXT_RHO_MIN] * h * h / (6.0 * extrema[EXT_MU_MAX])
+        if scheme == SCHEME_EULER:
+            dt_viscous = extrema[EXT_RHO_MIN] * h * h / (6.0 * extrema[EXT_MU_MAX])
+        elif scheme == SCHEME_AB2:
+            dt_viscous = REAL_EXTENT_AB2 * extrema[EXT_RHO_MIN] * h * h / (12.0 * extrema[EXT_MU_MAX])
+        else:
+            dt_viscous = REAL_EXTENT_RK3 * extrema[EXT_RHO_MIN] * h * h / (12.0 * extrema[EXT_MU_MAX])
     dt_advection = BIG
-    if extrema[EXT_ADVECTION] > 0.0:
+    if scheme == SCHEME_RK3:
+        rate = speed_sum / (IMAGINARY_EXTENT_RK3 * h)
+        if dt_viscous < BIG:
+            rate += 1.0 / dt_viscous
+        if rate > 0.0:
+            dt_advection = 1.0 / rate
+    elif extrema[EXT_ADVECTION] > 0.0:
         dt_advection = 2.0 / extrema[EXT_ADVECTION]
     limits[LIM_DT_CFL] = dt_cfl
     limits[LIM_DT_VISCOUS] = dt_viscous
@@ -454,5 +491,5 @@ def init_extrema(extrema: wp.array(dtype=wp.float32)):
 
 @wp.kernel
 def mark_tendency(has_tendency: wp.array(dtype=wp.int32)):
-    """One thread: the state now holds an explicit tendency (AB2 needs it from the second step)."""
+    """One thread: the state now holds an explicit tendency (AB2's second step on, RK3's later stages)."""
     has_tendency[0] = 1

@@ -82,6 +82,20 @@ def test_settling_speed_converges_as_the_fluid_step_shrinks(device):
     assert speeds[0] / speeds[2] - 1.0 < 0.15
 
 
+def test_rk3_settling_speed_barely_moves_with_a_four_times_larger_step(device):
+    """The same E3 settling at d/h = 4 with RK3 (the forcing and the spheres' Newton-Euler step in
+    each of its three stages): the speed 0.18 s after release at nu dt/h^2 = 0.16 and 0.04 differs
+    by less than 3% (measured 1.8%; 0.16 -> 0.08 -> 0.04 -> 0.02: 0.04509, 0.04476, 0.04429,
+    0.04396 m/s), where Euler moves 10.4% from 0.08 to 0.02 (the test above) and lies 6% above
+    RK3's answer at 0.02 even there (Euler 0.0460 m/s, its Richardson limit 0.0433)."""
+    case = TEN_CATE_CASES["E3"]
+    speeds = [speed_at(settle_in_container(case, device=device, cells_per_diameter=4.0, viscous_number=number,
+                                           duration=0.2, liquid={"time_scheme": "rk3", "cfl_number": 1.7}), 0.18)
+              for number in (0.16, 0.04)]
+    assert speeds[1] > 0.3 * case.peak_speed
+    assert abs(speeds[0] / speeds[1] - 1.0) < 0.03, speeds
+
+
 def test_a_liquid_run_recorded_before_the_coupling_key_resumes_with_the_seeds():
     """Run files written before [liquid] coupling existed ran the seed's coupling; their recorded
     scene reads as that on --resume (a direct-forcing resume would miss its checkpoint state), and a

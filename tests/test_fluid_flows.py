@@ -10,15 +10,17 @@ import pytest
 import warp as wp
 
 import fluid_helpers as fh
-from warp_tumbler.fluid import FaceField, FluidGrid, FluidModel, FluidSolver, FluidStabilityError, PressureOptions
+from warp_tumbler.fluid import (FaceField, FluidGrid, FluidModel, FluidSolver, FluidStabilityError, PressureOptions,
+                                stage_starts)
 
 AMPLITUDE = 0.3  # manufactured flow: |u| up to ~1.4 m/s in the unit box
 OMEGA = 20.0  # [rad/s] its time modulation T(t) = 1 + 0.5 sin(OMEGA t)
 
 
-def unit_box_solver(n, *, device, scheme="euler", tolerance=1e-7):
+def unit_box_solver(n, *, device, scheme="euler", tolerance=1e-7, cfl_number=0.5):
     grid = FluidGrid(shape=(n, n, n), spacing=1.0 / n)
-    model = FluidModel(grid=grid, gravity=(0.0, 0.0, 0.0), time_scheme=scheme, pressure=PressureOptions(tolerance=tolerance))
+    model = FluidModel(grid=grid, gravity=(0.0, 0.0, 0.0), time_scheme=scheme, cfl_number=cfl_number,
+                       pressure=PressureOptions(tolerance=tolerance))
     solver = FluidSolver(model, device=device)
     x = grid.cell_centres()
     states = [solver.state(density=fh.box_density(*x), viscosity=fh.box_viscosity(*x)) for _ in range(2)]
@@ -55,17 +57,26 @@ def test_momentum_operator_second_order(n, device):
     assert errors[0] / errors[1] >= 3.5, errors
 
 
-def run_box_flow(n, *, scheme, dt, steps, device, tolerance=1e-7):
+def run_box_flow(n, *, scheme, dt, steps, device, tolerance=1e-7, cfl_number=0.5, omega=OMEGA):
     """March the manufactured flow from its exact (discretely solenoidal) initial field; the forcing
-    is evaluated at t_n (Euler) or t_{n+1/2} (AB2), each scheme's consistent point."""
-    grid, solver, (state, scratch) = unit_box_solver(n, scheme=scheme, tolerance=tolerance, device=device)
-    forcing = fh.BoxFlowForcing(grid, amplitude=AMPLITUDE, omega=OMEGA)
+    is one of the explicit terms, evaluated at each stage's start (t_n; RK3 also t_n + 8/15 dt and
+    t_n + 2/3 dt)."""
+    grid, solver, (state, scratch) = unit_box_solver(n, scheme=scheme, tolerance=tolerance, cfl_number=cfl_number,
+                                                     device=device)
+    forcing = fh.BoxFlowForcing(grid, amplitude=AMPLITUDE, omega=omega)
     state.velocity.assign([f.astype(np.float32) for f in fh.box_flow_discrete_curl(grid, AMPLITUDE * forcing.time_factor(0.0)[0])])
-    force = FaceField.zeros(grid, device=device)
-    offset = 0.5 * dt if scheme == "ab2" else 0.0
+    starts = stage_starts(solver.stages)
+    stage_forces = [FaceField.zeros(grid, device=device) for _ in starts]
+
+    def force_of_step(k):
+        def at(start):
+            field = stage_forces[starts.index(start)]
+            field.assign(forcing.force((k + start) * dt))
+            return field
+        return at
+
     for k in range(steps):
-        force.assign(forcing.force(k * dt + offset))
-        solver.step(state_in=state, state_out=scratch, dt=dt, force=force)
+        solver.step(state_in=state, state_out=scratch, dt=dt, force=force_of_step(k))
         state, scratch = scratch, state
     report = solver.raise_if_unstable()
     assert report.worst_ratio <= 1.0
@@ -86,15 +97,23 @@ def test_manufactured_flow_second_order_in_space(device):
     assert rate >= 1.8, (errors, rate)
 
 
-@pytest.mark.parametrize("scheme, order", [("euler", 1.0), ("ab2", 2.0)])
-def test_time_error_shrinks_at_scheme_order(scheme, order, device):
-    """Same flow on a fixed 16^3 grid to t = 0.048 s with dt = 3, 1.5, 0.75 ms: the change between
-    successive halvings (Richardson, so the space error cancels) falls by 2^order. Measured 0.98-0.99
-    (Euler) and 1.95-2.01 (AB2); asserted within 0.2 of the order. Solver tolerance 1e-7 keeps the
-    projection's error far below the smallest change (~2e-5 of |u| for AB2)."""
+@pytest.mark.parametrize("scheme, order, dts, omega", [
+    ("euler", 1.0, (0.003, 0.0015, 0.00075), OMEGA),
+    ("ab2", 2.0, (0.003, 0.0015, 0.00075), OMEGA),
+    # RK3's error at those steps is below float32 round-off (changes of 1.4e-6 |u|): larger steps
+    # (Courant number up to 0.4, inside its limit) and a faster modulation bring it out
+    ("rk3", 3.0, (0.012, 0.006, 0.003), 100.0),
+])
+def test_time_error_shrinks_at_scheme_order(scheme, order, dts, omega, device):
+    """Same flow on a fixed 16^3 grid to t = 0.048 s with three steps a factor 2 apart: the change
+    between successive halvings (Richardson, so the space error cancels) falls by 2^order. Measured
+    0.98-0.99 (Euler), 1.95-2.01 (AB2) and 3.07 (RK3, the velocity third order with a projection
+    per stage); asserted within 0.2 of the order. Solver tolerance 1e-7 keeps the projection's
+    error far below the smallest change (~2e-5 of |u| for AB2)."""
     runs = []
-    for dt in (0.003, 0.0015, 0.00075):
-        _, state, _ = run_box_flow(16, scheme=scheme, dt=dt, steps=int(round(0.048 / dt)), device=device)
+    for dt in dts:
+        _, state, _ = run_box_flow(16, scheme=scheme, dt=dt, steps=int(round(0.048 / dt)), omega=omega,
+                                   cfl_number=1.7, device=device)
         runs.append([c.numpy().astype(np.float64) for c in state.velocity.components])
     changes = [max(np.abs(a - b).max() for a, b in zip(runs[i], runs[i + 1])) for i in range(2)]
     rate = math.log2(changes[0] / changes[1])

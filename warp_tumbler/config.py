@@ -201,8 +201,12 @@ class LiquidConfig:
                                              "step the worst check allowed (a warning; up to 5 times per command; "
                                              "the file's /scene time_step_changes records it); false: refused, "
                                              "and such a run stops")
-    time_scheme: str = param("euler", choices=("euler", "ab2"), doc="forward Euler (the seed's) or Adams-Bashforth 2")
-    cfl_number: float = param(0.5, gt=0.0, le=1.0, doc="C of the CFL limit dt <= C h / (largest speed)")
+    time_scheme: str = param("euler", choices=("euler", "ab2", "rk3"),
+                             doc="forward Euler (the seed's), Adams-Bashforth 2, or Wray's three-stage Runge-Kutta "
+                                 "(a projection and the coupling in every stage; stable to a Courant number of "
+                                 "sqrt(3); coupling = \"direct\" only)")
+    cfl_number: float = param(0.5, gt=0.0, le=1.732, doc="C of the CFL limit dt <= C h / (|u| + |v| + |w|): a bound on "
+                                                         "the Courant number (RK3's stability needs C <= sqrt(3))")
     pressure_method: str = param("multigrid", choices=("multigrid", "jacobi"), doc="CG preconditioner")
     pressure_tolerance: float = param(1.0e-6, gt=0.0, lt=1.0, doc="relative residual of the pressure solve")
     pressure_max_iterations: int = param(500, ge=1, le=100_000)
@@ -457,6 +461,9 @@ def _check_scene(cfg: Config) -> None:
     if cfg.liquid is not None and cfg.liquid.direct_forcing and cfg.liquid.body_retraction > 0.0:
         raise ConfigError(f"[liquid] body_retraction = {cfg.liquid.body_retraction!r}: only for coupling = \"seed\" "
                           "(direct forcing moves the spheres by Newton's equations, not by a fit of a forced body)")
+    if cfg.liquid is not None and cfg.liquid.time_scheme == "rk3" and not cfg.liquid.direct_forcing:
+        raise ConfigError("[liquid] time_scheme = \"rk3\": needs coupling = \"direct\" (the seed's volume forcing and "
+                          "rigid fit are a one-stage scheme)")
     if cfg.lubrication.enabled and cfg.liquid is None:
         raise ConfigError("[lubrication] enabled = true: needs a [liquid] table (lubrication acts in liquid only)")
     if cfg.output.record_start > cfg.run.duration:

@@ -42,12 +42,13 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+from fractions import Fraction
 
 import numpy as np
 import warp as wp
 
 from warp_tumbler.config import Config, ConfigError
-from warp_tumbler.fluid import FaceField, FluidGrid, FluidModel, FluidSolver, PressureOptions
+from warp_tumbler.fluid import STAGES, FaceField, FluidGrid, FluidModel, FluidSolver, PressureOptions
 from warp_tumbler.kernels import coupling as ck
 from warp_tumbler.markers import CouplingOptions, ImmersedBoundary, MarkerSet, disc_rectangle_area
 from warp_tumbler.model import Model, State
@@ -93,6 +94,7 @@ class LiquidStepper(GraphStepper):
         self.substeps_per_fluid_step = substeps_per_fluid_step
         self.use_graph = use_graph
         self.phase_timer = None  # benchmarks: name -> context manager, see _phase
+        self.stage_span = 1.0  # the share of fluid_dt the stage being recorded advances
         self._init_prescribed(cfg.particles.prescribed_velocity)
         self.record_forcing = self.prescribed_count > 0 if record_forcing is None else bool(record_forcing)
         # P1: the DEM adds contact forces only; gravity acts on the mixture in the liquid solve
@@ -292,10 +294,20 @@ class LiquidStepper(GraphStepper):
         return self.phase_timer(name) if self.phase_timer is not None else contextlib.nullcontext()
 
     def _fluid_step(self, current, following):
-        """One fluid step current -> following, in the order of the module doc."""
+        """One fluid step current -> following: each of the scheme's stages in the order of the
+        module doc (RK3's three run current -> following -> current -> following)."""
+        stages = self.solver.stages
+        for index, stage in enumerate(stages):
+            into = following if index % 2 == 0 else current  # an odd count of stages ends in `following`
+            self._stage(current if index % 2 == 0 else following, into, stage, check=index == 0)
+
+    def _stage(self, current, following, stage, *, check: bool):
+        """One stage (the whole step for Euler and AB2): P1 over span dt, P2, F1 with the stage's
+        weights, the forcing, F2 over span dt, P3."""
         s, m, dt = self.state, self.model, self.fluid_dt
+        self.stage_span = stage.span
         with self._phase("dem"):
-            self.dem.record_block()  # P1
+            self.dem.record_block(substeps=round(stage.span * self.substeps_per_fluid_step))  # P1
         with self._phase("forcing"):
             wp.launch(ck.drum_speed_to_walls, dim=1, device=self.device,
                       inputs=[s.drum_drive, s.step_counter, m.dt], outputs=[self.solver.wall_angular_velocity])
@@ -306,22 +318,28 @@ class LiquidStepper(GraphStepper):
             # The faces a forcing resets to rigid motion every step are left out of the advection
             # limit: seed, alpha^{n+1} of spheres and drum body (P2 above: u^n was just forced there;
             # with [liquid] exclusion_volume the cut faces near a contact are not forced, yet weighted
-            # as if they were); direct, only the drum's body.
-            forced = self.drum_body_share if self.direct else self.ib.solid_fraction
-            self.solver.check_stability(state=current, dt=dt, forced_fraction=forced)
-            self.solver.advance_momentum(state_in=current, state_out=following, dt=dt)  # F1: u~
+            # as if they were); direct, only the drum's body. Checked once per step, from u^n.
+            if check:
+                forced = self.drum_body_share if self.direct else self.ib.solid_fraction
+                self.solver.check_stability(state=current, dt=dt, forced_fraction=forced)
+            self.solver.advance_momentum(state_in=current, state_out=following, dt=dt, stage=stage)  # F1: u~
         with self._phase("forcing"):
             if self.direct:
                 self.force_to_surfaces(following)  # P2 and B on u~
             else:
                 self.force_to_drum(following)  # B, on u~
         with self._phase("pressure"):
-            self.solver.project(state_in=current, state_out=following, dt=dt)  # F2
+            self.solver.project(state_in=current, state_out=following, dt=stage.span * dt)  # F2
         with self._phase("forcing"):
             if self.direct:
                 self.move_spheres(following)  # P3: Newton-Euler
             else:
                 self.rigidify(following)  # P3: the seed's fit
+
+    @property
+    def stage_buoyant_gravity_step(self) -> wp.vec3:
+        """The sphere's weight less buoyancy over the present stage's span of dt, per unit mass [m/s]."""
+        return wp.vec3(*(self.stage_span * g for g in self.buoyant_gravity_step))
 
     def _apply(self, fluid_state):
         self.ib.apply_force(velocity=fluid_state.velocity, force=self.force, density=fluid_state.density,
@@ -415,12 +433,12 @@ class LiquidStepper(GraphStepper):
         wp.launch(ck.sphere_motion_direct_forcing, dim=self.model.particle_count, device=self.device,
                   inputs=[self.prescribed, self.prescribed_velocity, self.prescribed_angular_velocity, ib.moments,
                           self.reaction_force, self.reaction_torque, self.model.particle_inv_mass,
-                          self.model.particle_inv_inertia, self.fluid_dt, wp.vec3(*self.buoyant_gravity_step),
+                          self.model.particle_inv_inertia, self.fluid_dt, self.stage_buoyant_gravity_step,
                           int(self.record_forcing)],
                   outputs=[self.inner_momentum, s.velocity, s.angular_velocity, self.forcing_impulse,
                            self.forcing_angular_impulse])
         if self.dry_contacts:
-            ib.keep_motion_in_contact(prescribed=self.prescribed, buoyant_gravity_step=self.buoyant_gravity_step,
+            ib.keep_motion_in_contact(prescribed=self.prescribed, buoyant_gravity_step=self.stage_buoyant_gravity_step,
                                       velocity_after_contacts=self.velocity_after_contacts,
                                       angular_velocity_after_contacts=self.angular_velocity_after_contacts,
                                       velocity=s.velocity, angular_velocity=s.angular_velocity)
@@ -595,7 +613,19 @@ class LiquidStepper(GraphStepper):
                 -self.forcing_angular_impulse.numpy().sum(axis=1).astype(np.float64))
 
 
-def liquid_substeps(dem_dt_max: float, fluid_dt: float) -> int:
-    """Even number of DEM substeps filling one fluid step with a step no larger than dem_dt_max."""
+def substep_multiple(time_scheme: str) -> int:
+    """The DEM substeps of a fluid step come in multiples of this: every stage's span of them an even
+    count (the DEM's ping-pong buffers); 2 for one-stage schemes, 30 for RK3 (spans 8/15, 2/15, 1/3)."""
+    multiple = 2
+    for stage in STAGES[time_scheme]:
+        span = Fraction(stage.span).limit_denominator(1000)
+        multiple = math.lcm(multiple, 2 * span.denominator // math.gcd(2, span.numerator))
+    return multiple
+
+
+def liquid_substeps(dem_dt_max: float, fluid_dt: float, time_scheme: str = "euler") -> int:
+    """DEM substeps filling one fluid step with a step no larger than dem_dt_max, a multiple of
+    substep_multiple(time_scheme)."""
+    multiple = substep_multiple(time_scheme)
     n = math.ceil(fluid_dt / dem_dt_max - 1e-9)
-    return n + (n % 2)
+    return multiple * math.ceil(n / multiple)

@@ -40,10 +40,13 @@ __all__ = [
     "StabilityReport",
     "FluidStabilityError",
     "FluidSolver",
+    "Stage",
+    "STAGES",
 ]
 
-TIME_SCHEMES = ("euler", "ab2")
+TIME_SCHEMES = ("euler", "ab2", "rk3")
 PRESSURE_METHODS = ("multigrid", "jacobi")
+MAX_CFL_NUMBER = math.sqrt(3.0)  # RK3's imaginary extent; past it no explicit scheme here is stable
 MULTIGRID_LAYOUTS = ("shared", "separate")
 AUTO_BLOCK_CELLS = 2048
 """PressureOptions.coarse_block_cells=None: the largest level the shared layout's block takes, if it fits."""
@@ -203,6 +206,38 @@ class PressureOptions:
             raise ValueError(f"PressureOptions: multigrid layout out of range in {self}")
 
 
+@dataclass(frozen=True)
+class Stage:
+    """One stage of a time scheme from u^k to u^{k+1}, over the fluid step dt:
+    rho u~ = rho u^k + dt (current G^k + previous G^{k-1} - span grad p^k), then a projection over
+    span dt. A coupled stepper moves the spheres span dt per stage too."""
+
+    current: float
+    previous: float
+    span: float
+
+
+STAGES = {
+    "euler": (Stage(1.0, 0.0, 1.0),),
+    # AB2 from its second step (the kernel takes (1, 0) while the state holds no G)
+    "ab2": (Stage(1.5, -0.5, 1.0),),
+    # Wray's low-storage third-order Runge-Kutta (Wray 1990; Rai & Moin 1991; the scheme
+    # Uhlmann 2005 and Breugem 2012 couple their particles into), spans 8/15, 2/15, 1/3
+    "rk3": (Stage(8.0 / 15.0, 0.0, 8.0 / 15.0), Stage(5.0 / 12.0, -17.0 / 60.0, 2.0 / 15.0),
+            Stage(3.0 / 4.0, -5.0 / 12.0, 1.0 / 3.0)),
+}
+"""time_scheme -> its stages, in order."""
+
+
+def stage_starts(stages: tuple[Stage, ...]) -> tuple[float, ...]:
+    """The share of dt elapsed when each stage starts (RK3: 0, 8/15, 2/3)."""
+    starts, elapsed = [], 0.0
+    for stage in stages:
+        starts.append(elapsed)
+        elapsed += stage.span
+    return tuple(starts)
+
+
 @dataclass(frozen=True, kw_only=True)
 class FluidModel:
     """What does not change during a run."""
@@ -212,16 +247,19 @@ class FluidModel:
     """Gravitational acceleration [m/s^2]."""
     time_scheme: str = "euler"
     """"euler": the seed's forward Euler; "ab2": second-order Adams-Bashforth for the explicit terms
-    (advection, viscosity, gravity; the first step is Euler)."""
+    (advection, viscosity, gravity; the first step is Euler); "rk3": Wray's three-stage Runge-Kutta,
+    a projection per stage, stable to a Courant number of sqrt(3) (STAGES; kernels/grid.py
+    stability_limits)."""
     cfl_number: float = 0.5
-    """C in the limit dt <= C h / max(|u| + |v| + |w|)."""
+    """C in the limit dt <= C h / max(|u| + |v| + |w|): a bound on the Courant number, up to
+    sqrt(3) (RK3's stability limit without viscosity)."""
     pressure: PressureOptions = PressureOptions()
 
     def __post_init__(self):
         if self.time_scheme not in TIME_SCHEMES:
             raise ValueError(f"FluidModel.time_scheme must be one of {TIME_SCHEMES}, got {self.time_scheme!r}")
-        if not 0.0 < self.cfl_number <= 1.0:
-            raise ValueError(f"FluidModel.cfl_number must be in (0, 1], got {self.cfl_number}")
+        if not 0.0 < self.cfl_number <= MAX_CFL_NUMBER:
+            raise ValueError(f"FluidModel.cfl_number must be in (0, {MAX_CFL_NUMBER:.4g}], got {self.cfl_number}")
         if len(self.gravity) != 3:
             raise ValueError(f"FluidModel.gravity must have three components, got {self.gravity}")
 
@@ -242,7 +280,7 @@ class FluidState:
     viscosity: wp.array
     """Dynamic viscosity mu per cell [Pa s]."""
     tendency: FaceField | None
-    """AB2 only: explicit tendency G of the step that produced this state [N/m^3]."""
+    """AB2 and RK3: explicit tendency G of the step (stage) that produced this state [N/m^3]."""
     has_tendency: wp.array
     """int32, shape (1,): 1 once ``tendency`` holds a G (so AB2's first step is Euler)."""
 
@@ -633,7 +671,9 @@ class FluidSolver:
         A device array, so a kernel inside a captured step may change it (spin-up)."""
         self._grid = model.grid.device_struct()
         self._gravity = wp.vec3(*model.gravity)
-        self._scheme = gk.SCHEME_AB2 if model.time_scheme == "ab2" else gk.SCHEME_EULER
+        self._scheme = {"euler": gk.SCHEME_EULER, "ab2": gk.SCHEME_AB2, "rk3": gk.SCHEME_RK3}[model.time_scheme]
+        self.stages = STAGES[model.time_scheme]
+        """The scheme's stages (a coupled stepper runs its forcing and projection in each)."""
         self._extrema = wp.zeros(gk.EXTREMA_COUNT, dtype=wp.float32, device=self.device)
         wp.launch(gk.init_extrema, dim=1, inputs=[self._extrema], device=self.device)
         self._limits = wp.zeros(gk.LIMITS_COUNT, dtype=wp.float32, device=self.device)
@@ -655,7 +695,7 @@ class FluidSolver:
             pressure_increment=wp.zeros(grid.shape, dtype=wp.float64, device=dev),
             density=cells(density),
             viscosity=cells(viscosity),
-            tendency=FaceField.zeros(grid, device=dev) if self._scheme == gk.SCHEME_AB2 else None,
+            tendency=FaceField.zeros(grid, device=dev) if self._scheme != gk.SCHEME_EULER else None,
             has_tendency=wp.zeros(1, dtype=wp.int32, device=dev),
         )
 
@@ -665,13 +705,17 @@ class FluidSolver:
 
     # -- (a) momentum --
 
-    def advance_momentum(self, *, state_in: FluidState, state_out: FluidState, dt: float, force: FaceField | None = None) -> None:
+    def advance_momentum(self, *, state_in: FluidState, state_out: FluidState, dt: float, force: FaceField | None = None,
+                         stage: Stage | None = None) -> None:
         """Provisional velocity into state_out.velocity:
-        rho^{n+1} u~ = rho^n u^n + dt (G* - grad p^n + force), G = -div(rho u u) + div(mu (grad u + grad u^T)) + rho g,
-        G* = G^n (Euler) or 3/2 G^n - 1/2 G^{n-1} (AB2). Reads u^n, p^n, rho^n, mu^n from state_in and
-        rho^{n+1} from state_out.density. dt [s]; force [N/m^3] per face (e.g. particle forcing) or None."""
+        rho^{k+1} u~ = rho^k u^k + dt (a G^k + b G^{k-1} - c grad p^k), G = -div(rho u u) + div(mu (grad u + grad u^T)) + rho g + force,
+        (a, b, c) the ``stage``'s weights (default: the scheme's first; Euler (1, 0, 1), AB2 (3/2, -1/2, 1)
+        from its second step). Reads u^k, p^k, rho^k, mu^k from state_in and rho^{k+1} from
+        state_out.density. dt [s]: the whole step; force [N/m^3] per face (e.g. a manufactured
+        forcing) or None. Project with span dt afterwards."""
         grid = self.model.grid
-        ab2 = self._scheme == gk.SCHEME_AB2
+        stage = self.stages[0] if stage is None else stage
+        stores = self._scheme != gk.SCHEME_EULER
         u, v, w = state_in.velocity.components
         for axis in range(3):
             wp.launch(
@@ -682,6 +726,9 @@ class FluidSolver:
                     float(dt),
                     self._gravity,
                     self._scheme,
+                    float(stage.current),
+                    float(stage.previous),
+                    float(stage.span),
                     u,
                     v,
                     w,
@@ -692,14 +739,14 @@ class FluidSolver:
                     self.wall_angular_velocity,
                     force.components[axis] if force is not None else None,
                     int(force is not None),
-                    state_in.tendency.components[axis] if ab2 else None,
+                    state_in.tendency.components[axis] if stores else None,
                     state_in.has_tendency,
                     state_out.velocity.components[axis],
-                    state_out.tendency.components[axis] if ab2 else None,
+                    state_out.tendency.components[axis] if stores else None,
                 ],
                 device=self.device,
             )
-        if ab2:
+        if stores:
             wp.launch(gk.mark_tendency, dim=1, inputs=[state_out.has_tendency], device=self.device)
 
     # -- (b) projection --
@@ -747,7 +794,7 @@ class FluidSolver:
         wp.launch(
             gk.stability_limits,
             dim=1,
-            inputs=[float(grid.spacing), float(dt), float(self.model.cfl_number), self._extrema, self._limits],
+            inputs=[float(grid.spacing), float(dt), float(self.model.cfl_number), self._scheme, self._extrema, self._limits],
             device=self.device,
         )
 
@@ -780,14 +827,22 @@ class FluidSolver:
 
     # -- convenience --
 
-    def step(self, *, state_in: FluidState, state_out: FluidState, dt: float, force: FaceField | None = None) -> None:
-        """One liquid-only step (check, advance, project) with rho and mu unchanged: copies
-        state_in's density and viscosity into state_out first."""
+    def step(self, *, state_in: FluidState, state_out: FluidState, dt: float, force=None) -> None:
+        """One liquid-only step (check, then advance and project in each stage) with rho and mu
+        unchanged: copies state_in's density and viscosity into state_out first. The result is in
+        state_out; a scheme of several stages uses state_in as its other buffer (RK3: in -> out ->
+        in -> out). force: None, a FaceField [N/m^3], or a callable taking the share of dt elapsed
+        at a stage's start and returning the FaceField for that stage."""
         wp.copy(state_out.density, state_in.density)
         wp.copy(state_out.viscosity, state_in.viscosity)
         self.check_stability(state=state_in, dt=dt)
-        self.advance_momentum(state_in=state_in, state_out=state_out, dt=dt, force=force)
-        self.project(state_in=state_in, state_out=state_out, dt=dt)
+        current = state_in
+        for index, (stage, start) in enumerate(zip(self.stages, stage_starts(self.stages))):
+            following = state_out if index % 2 == 0 else state_in  # an odd count of stages ends in state_out
+            stage_force = force(start) if callable(force) else force
+            self.advance_momentum(state_in=current, state_out=following, dt=dt, force=stage_force, stage=stage)
+            self.project(state_in=current, state_out=following, dt=stage.span * dt)
+            current = following
 
     def divergence(self, state: FluidState) -> np.ndarray:
         """div(u) per cell [1/s] (host copy; diagnostics and tests)."""

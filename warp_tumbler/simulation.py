@@ -28,6 +28,7 @@ import warp as wp
 
 from warp_tumbler.config import Config, ConfigError, config_to_dict
 from warp_tumbler.fill import lattice_fill
+from warp_tumbler.kernels import grid as gk
 from warp_tumbler.model import build_model, dem_step_limits, make_state
 from warp_tumbler.stepper import DEMStepper
 
@@ -79,27 +80,36 @@ class RunPlan:
 
 def liquid_step_limits(cfg: Config, grid) -> dict[str, tuple[float, str]]:
     """The explicit limits on the fluid step that are known before a run [s], name -> (limit, how):
-    the formulas of kernels/grid.py stability_limits (docs/METHOD.md sec. 3) with what is known in
-    advance. Viscous, rho_min h^2 / (6 mu_max), does not depend on the flow. CFL is taken at the
-    drum's rigid rotation over the grid's box (the drum's body outside the cylinder turns with
-    it), central advection at the liquid's speed by the cylinder, Omega R, with the liquid's nu
-    (the device check counts each face's u^2 with its liquid share, so the forced drum body and
-    the beads' interiors do not set it): speeds every run of a turning drum reaches; faster flow is
+    the formulas of kernels/grid.py stability_limits (docs/METHOD.md sec. 3) for the scene's
+    time_scheme, with what is known in advance. Viscous, R rho_min h^2 / (12 mu_max) (R where the
+    scheme's stability region meets the negative real axis), does not depend on the flow. CFL is
+    taken at the drum's rigid rotation over the grid's box (the drum's body outside the cylinder
+    turns with it); Euler's and AB2's central advection at the liquid's speed by the cylinder,
+    Omega R, with the liquid's nu (the device check counts each face's u^2 with its liquid share,
+    so the forced drum body does not set it); RK3's advection and viscosity together (its stability
+    diamond) at the drum's rotation: speeds every run of a turning drum reaches; faster flow is
     caught on the device every step."""
     liquid, h = cfg.liquid, grid.spacing
     rho_p = cfg.particles.density if cfg.particles.count else liquid.density
     rho_min = min(liquid.density, rho_p)
     mu = liquid.dynamic_viscosity  # the mixture's viscosity is the liquid's inside spheres too
-    limits = {"explicit viscous": (rho_min * h * h / (6.0 * mu), f"rho_min h^2 / (6 mu) at h = {h:.4g} m")}
+    extent = {"euler": gk.REAL_EXTENT_EULER, "ab2": gk.REAL_EXTENT_AB2, "rk3": gk.REAL_EXTENT_RK3}[liquid.time_scheme]
+    viscous = extent * rho_min * h * h / (12.0 * mu)
+    limits = {"explicit viscous": (viscous, f"{extent:.4g} rho_min h^2 / (12 mu) at h = {h:.4g} m ({liquid.time_scheme})")}
     omega = abs(cfg.drum.angular_velocity)
     if omega > 0.0:
         half_x, half_y = 0.5 * grid.shape[0] * h, 0.5 * grid.shape[1] * h
         speed_sum = omega * (half_x + half_y)  # |u| + |v| of rigid rotation at the box's corners
         limits["CFL"] = (liquid.cfl_number * h / speed_sum,
                          f"C h / (|u| + |v| + |w|) at the drum's rotation ({speed_sum:.3g} m/s at the grid's corners)")
-        wall_speed = omega * cfg.drum.radius
-        limits["central-advection"] = (2.0 * (mu / liquid.density) / wall_speed**2,
-                                       f"2 nu / |u|^2 of the liquid at the drum's wall ({wall_speed:.3g} m/s)")
+        if liquid.time_scheme == "rk3":
+            limits["RK3 advection-viscous"] = (
+                1.0 / (speed_sum / (gk.IMAGINARY_EXTENT_RK3 * h) + 1.0 / viscous),
+                f"1 / (S / (sqrt(3) h) + 12 nu / (2.513 h^2)) at the drum's rotation (S = {speed_sum:.3g} m/s)")
+        else:
+            wall_speed = omega * cfg.drum.radius
+            limits["central-advection"] = (2.0 * (mu / liquid.density) / wall_speed**2,
+                                           f"2 nu / |u|^2 of the liquid at the drum's wall ({wall_speed:.3g} m/s)")
     return limits
 
 
@@ -132,7 +142,7 @@ def plan_run(cfg: Config, duration: float | None = None) -> RunPlan:
     last = max(math.floor(duration / interval + 1e-9), first)
     checkpoint_every = max(1, round(cfg.output.checkpoint_interval / interval))
     if cfg.is_liquid:
-        from warp_tumbler.coupling import FLUID_STEPS_PER_BLOCK, fluid_grid_for, liquid_substeps
+        from warp_tumbler.coupling import FLUID_STEPS_PER_BLOCK, fluid_grid_for, liquid_substeps, substep_multiple
 
         grid = fluid_grid_for(cfg)
         if grid.cell_count > MAX_GRID_CELLS:
@@ -143,10 +153,10 @@ def plan_run(cfg: Config, duration: float | None = None) -> RunPlan:
         time_step, notes = _liquid_time_step(cfg, grid)
         blocks_per_snapshot = math.ceil(interval / (FLUID_STEPS_PER_BLOCK * time_step) - 1e-9)
         fluid_dt = interval / (FLUID_STEPS_PER_BLOCK * blocks_per_snapshot)
-        substeps = liquid_substeps(dt_max, fluid_dt)
+        substeps = liquid_substeps(dt_max, fluid_dt, cfg.liquid.time_scheme)
         dt = float(np.float32(fluid_dt / substeps))
         if dt > dt_max:
-            substeps += 2
+            substeps += substep_multiple(cfg.liquid.time_scheme)
             dt = float(np.float32(fluid_dt / substeps))
         block = FLUID_STEPS_PER_BLOCK * substeps
         return RunPlan(dt=dt, substeps_per_block=block, blocks_per_snapshot=blocks_per_snapshot,

@@ -157,15 +157,17 @@ class DEMStepper(GraphStepper):
         else:
             wp.launch(dem_kernels.dem_substep, dim=m.particle_count, **arguments)
 
-    def record_block(self):
-        """Issue the launches of one block (used for capture and for eager stepping)."""
+    def record_block(self, substeps: int | None = None):
+        """Issue the launches of one block (used for capture and for eager stepping); `substeps`
+        (even) in place of the stepper's own count: a liquid scheme's stage fills its span with them."""
+        substeps = self.substeps if substeps is None else substeps
         check = self.model.neighbour_check_interval
-        for k in range(self.substeps):
+        for k in range(substeps):
             if k % check == 0 and k % 2 == 0:
                 wp.capture_if(self.state.rebuild_flag, self.rebuild_neighbours)
             self._substep(k, forward=(k % 2 == 0))
         wp.launch(dem_kernels.advance_step_counter, dim=1, device=self.device,
-                  inputs=[self.state.step_counter, self.substeps])
+                  inputs=[self.state.step_counter, substeps])
         wp.launch(dem_kernels.flag_runaway_speed, dim=self.model.particle_count, device=self.device,
                   inputs=[self.state.velocity, self.speed_limit, self.peak_speed], outputs=[self.state.status_flags])
 

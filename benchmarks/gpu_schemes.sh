@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# The liquid's time schemes on a GPU, in parts (PARTS):
+#   cost     bench_liquid on oil_5rpm: Euler at the scene's 0.4 ms, RK3 at 1.2 and 1.6 ms (cfl_number 1.7)
+#   tencate  ten Cate E3 and E4 at d/h 10 with RK3, nu dt/h^2 0.2, 0.1, 0.05, 0.02 (Euler's rows: gpu_coupling.sh dt)
+#   oil      the whole oil_5rpm protocol with RK3 at STEP (default 1.6 ms) for fill SEEDS (default 1), then analyze
+# There: source /tmp/devwarp/use.sh && PARTS="cost tencate" bash benchmarks/gpu_schemes.sh; results in $OUT
+set -uo pipefail
+OUT=${OUT:-/tmp/bench-out}
+PARTS=${PARTS:-cost}
+STEP=${STEP:-1.6e-3}
+SEEDS=${SEEDS:-1}
+mkdir -p "$OUT"
+cd "$(dirname "$0")/.."
+has() { [[ " $PARTS " == *" $1 "* ]]; }
+nvidia-smi --query-gpu=name,clocks.sm,clocks.mem --format=csv,noheader
+RK3=(--set 'liquid.time_scheme="rk3"' --set liquid.cfl_number=1.7)
+if has cost; then
+  timeout 120 python3 benchmarks/bench_liquid.py --scene oil_5rpm --warm 0.2 --measure 0.4 --out "$OUT/schemes_cost.jsonl" \
+    2>&1 | grep -v "^RESULT" | tail -n 3
+  for step in 1.2e-3 1.6e-3; do
+    timeout 120 python3 benchmarks/bench_liquid.py --scene oil_5rpm --warm 0.2 --measure 0.4 "${RK3[@]}" \
+      --set liquid.time_step=$step --out "$OUT/schemes_cost.jsonl" 2>&1 | grep -v "^RESULT" | tail -n 3
+  done
+fi
+if has tencate; then
+  for case in E3 E4; do
+    timeout 200 python3 benchmarks/bench_ten_cate.py --duration 1.4 --case $case --set time_scheme=rk3 --set cfl_number=1.7 \
+      --viscous-number 0.2 0.1 0.05 0.02 --out "$OUT/schemes_tencate.jsonl" > /dev/null 2>"$OUT/err_tencate_$case.txt"
+  done
+  python3 - "$OUT/schemes_tencate.jsonl" <<'PY'
+import json, sys
+for line in open(sys.argv[1]):
+    r = json.loads(line)
+    if "failed" in r:
+        print(r["case"], r["liquid"], f"nu_dt/h2 {r['viscous_number']:.4f} FAILED: {r['failed'][:160]}")
+        continue
+    print(r["case"], r["liquid"], f"d/h {r['cells_per_diameter']:.2f} nu_dt/h2 {r['viscous_number']:.4f} peak {r['peak_speed']:.5f} "
+          f"at {r['peak_time']:.3f} s, error {100 * r['error']:+.2f}%, wall {r['wall_s']:.1f} s")
+PY
+fi
+if has oil; then
+  for seed in $SEEDS; do
+    scene="$OUT/oil_5rpm_rk3_seed$seed.toml"
+    sed "s/^seed = 1$/seed = $seed/" configs/oil_5rpm.toml > "$scene"
+    printf 'time_scheme = "rk3"\ncfl_number = 1.7\n' >> "$scene"  # [liquid] is the file's last table
+    sed -i "s/^time_step = 4.0e-4$/time_step = $STEP/" "$scene"
+    start=$(date +%s)
+    timeout 560 warp-tumbler simulate "$scene" --out "$OUT/oil_rk3_s$seed.h5" --quiet > "$OUT/oil_rk3_s$seed.txt" 2>&1
+    echo "oil_5rpm rk3 seed $seed step $STEP: exit $? wall $(( $(date +%s) - start )) s"
+    tail -n 4 "$OUT/oil_rk3_s$seed.txt"
+    warp-tumbler analyze "$OUT/oil_rk3_s$seed.h5" 2>&1 | tail -n 25 | tee "$OUT/oil_rk3_s$seed.analysis.txt"
+    rm -f "$OUT/oil_rk3_s$seed.h5"  # too large to bring back; the analysis stays
+  done
+fi
