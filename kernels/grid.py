@@ -359,8 +359,8 @@ LIMITS_COUNT = 6
 
 # Where each scheme's stability region (amplification |g(z)| <= 1, z = lambda dt) meets the real and
 # the imaginary axis. Central differences on the staggered grid put the eigenvalues of advection in
-# |Im z| <= dt sum|u_i| / h and those of viscosity in -12 nu dt / h^2 <= Re z <= 0 (3D).
-REAL_EXTENT_EULER = wp.constant(2.0)  # |1 + z| <= 1
+# |Im z| <= dt sum|u_i| / h and those of viscosity in -12 nu dt / h^2 <= Re z <= 0 (3D). Euler's
+# region |1 + z| <= 1 meets the real axis at -2 (its viscous limit h^2 / (6 nu), written out below).
 REAL_EXTENT_AB2 = wp.constant(1.0)  # z = -1: the root -1 of xi^2 - (1 + 3z/2) xi + z/2
 REAL_EXTENT_RK3 = wp.constant(2.5127453266183286)  # 1 + z + z^2/2 + z^3/6 = -1
 IMAGINARY_EXTENT_RK3 = wp.constant(1.7320508075688772)  # sqrt(3): |g(iy)|^2 = 1 - y^4/12 + y^6/36

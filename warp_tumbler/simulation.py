@@ -93,9 +93,12 @@ def liquid_step_limits(cfg: Config, grid) -> dict[str, tuple[float, str]]:
     rho_p = cfg.particles.density if cfg.particles.count else liquid.density
     rho_min = min(liquid.density, rho_p)
     mu = liquid.dynamic_viscosity  # the mixture's viscosity is the liquid's inside spheres too
-    extent = {"euler": gk.REAL_EXTENT_EULER, "ab2": gk.REAL_EXTENT_AB2, "rk3": gk.REAL_EXTENT_RK3}[liquid.time_scheme]
-    viscous = extent * rho_min * h * h / (12.0 * mu)
-    limits = {"explicit viscous": (viscous, f"{extent:.4g} rho_min h^2 / (12 mu) at h = {h:.4g} m ({liquid.time_scheme})")}
+    extent = {"ab2": gk.REAL_EXTENT_AB2, "rk3": gk.REAL_EXTENT_RK3}.get(liquid.time_scheme)
+    if liquid.time_scheme == "euler":
+        viscous, formula = rho_min * h * h / (6.0 * mu), "rho_min h^2 / (6 mu)"
+    else:
+        viscous, formula = extent * rho_min * h * h / (12.0 * mu), f"{extent:.4g} rho_min h^2 / (12 mu) ({liquid.time_scheme})"
+    limits = {"explicit viscous": (viscous, f"{formula} at h = {h:.4g} m")}
     omega = abs(cfg.drum.angular_velocity)
     if omega > 0.0:
         half_x, half_y = 0.5 * grid.shape[0] * h, 0.5 * grid.shape[1] * h
