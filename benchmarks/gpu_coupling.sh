@@ -36,14 +36,5 @@ if has cost; then  # the oil drum's step: the seed's coupling and direct forcing
       --out "$OUT/cost.jsonl" 2>&1 | grep -v "^RESULT" | tail -n 4
   done
 fi
-python3 - "$OUT/coupling.jsonl" <<'PY'
-import json, sys
-for line in open(sys.argv[1]):
-    r = json.loads(line)
-    if "failed" in r:
-        print(r["case"], r["liquid"], f"d/h {r['cells_per_diameter']:.2f} nu_dt/h2 {r['viscous_number']:.4f} FAILED: {r['failed'][:160]}")
-        continue
-    print(r["case"], r["liquid"], f"d/h {r['cells_per_diameter']:.2f} nu_dt/h2 {r['viscous_number']:.4f} peak {r['peak_speed']:.5f} "
-          f"at {r['peak_time']:.3f} s, error {100 * r['error']:+.2f}%, wall {r['wall_s']:.1f} s")
-PY
+python3 ten_cate_summary.py "$OUT/coupling.jsonl"
 tail -n 3 "$OUT"/err_*.txt 2>/dev/null | grep -v "^$" | tail -n 12

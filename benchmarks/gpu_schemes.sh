@@ -27,16 +27,7 @@ if has tencate; then
     timeout 200 python3 benchmarks/bench_ten_cate.py --duration 1.4 --case $case --set time_scheme=rk3 --set cfl_number=1.7 \
       --viscous-number 0.2 0.1 0.05 0.02 --out "$OUT/schemes_tencate.jsonl" > /dev/null 2>"$OUT/err_tencate_$case.txt"
   done
-  python3 - "$OUT/schemes_tencate.jsonl" <<'PY'
-import json, sys
-for line in open(sys.argv[1]):
-    r = json.loads(line)
-    if "failed" in r:
-        print(r["case"], r["liquid"], f"nu_dt/h2 {r['viscous_number']:.4f} FAILED: {r['failed'][:160]}")
-        continue
-    print(r["case"], r["liquid"], f"d/h {r['cells_per_diameter']:.2f} nu_dt/h2 {r['viscous_number']:.4f} peak {r['peak_speed']:.5f} "
-          f"at {r['peak_time']:.3f} s, error {100 * r['error']:+.2f}%, wall {r['wall_s']:.1f} s")
-PY
+  python3 benchmarks/ten_cate_summary.py "$OUT/schemes_tencate.jsonl"
 fi
 if has oil; then
   for seed in $SEEDS; do

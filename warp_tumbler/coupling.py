@@ -296,10 +296,9 @@ class LiquidStepper(GraphStepper):
     def _fluid_step(self, current, following):
         """One fluid step current -> following: each of the scheme's stages in the order of the
         module doc (RK3's three run current -> following -> current -> following)."""
-        stages = self.solver.stages
-        for index, stage in enumerate(stages):
-            into = following if index % 2 == 0 else current  # an odd count of stages ends in `following`
-            self._stage(current if index % 2 == 0 else following, into, stage, check=index == 0)
+        for index, stage in enumerate(self.solver.stages):  # an odd count of stages ends in `following`
+            self._stage(current, following, stage, check=index == 0)
+            current, following = following, current
 
     def _stage(self, current, following, stage, *, check: bool):
         """One stage (the whole step for Euler and AB2): P1 over span dt, P2, F1 with the stage's

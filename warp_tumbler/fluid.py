@@ -836,13 +836,12 @@ class FluidSolver:
         wp.copy(state_out.density, state_in.density)
         wp.copy(state_out.viscosity, state_in.viscosity)
         self.check_stability(state=state_in, dt=dt)
-        current = state_in
-        for index, (stage, start) in enumerate(zip(self.stages, stage_starts(self.stages))):
-            following = state_out if index % 2 == 0 else state_in  # an odd count of stages ends in state_out
+        current, following = state_in, state_out  # an odd count of stages ends in state_out
+        for stage, start in zip(self.stages, stage_starts(self.stages)):
             stage_force = force(start) if callable(force) else force
             self.advance_momentum(state_in=current, state_out=following, dt=dt, force=stage_force, stage=stage)
             self.project(state_in=current, state_out=following, dt=stage.span * dt)
-            current = following
+            current, following = following, current
 
     def divergence(self, state: FluidState) -> np.ndarray:
         """div(u) per cell [1/s] (host copy; diagnostics and tests)."""
