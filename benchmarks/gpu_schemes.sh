@@ -3,12 +3,18 @@
 #   cost     bench_liquid on oil_5rpm: Euler at the scene's 0.4 ms, RK3 at 1.2 and 1.6 ms (cfl_number 1.7)
 #   tencate  ten Cate E3 and E4 at d/h 10 with RK3, nu dt/h^2 0.2, 0.1, 0.05, 0.02 (Euler's rows: gpu_coupling.sh dt)
 #   oil      the whole oil_5rpm protocol with RK3 at STEP (default 1.6 ms) for fill SEEDS (default 1), then analyze
+#   live     the whole protocol of SCENE (default oil_5rpm) with [liquid] step_control = "live" for each scheme in
+#            LIVE (default "rk3"), the step at most LIVE_CAP (default 3.2 ms), for fill SEEDS; then the steps taken
+#            over the recorded window and analyze
 # There: source /tmp/devwarp/use.sh && PARTS="cost tencate" bash benchmarks/gpu_schemes.sh; results in $OUT
 set -uo pipefail
 OUT=${OUT:-/tmp/bench-out}
 PARTS=${PARTS:-cost}
 STEP=${STEP:-1.6e-3}
 SEEDS=${SEEDS:-1}
+SCENE=${SCENE:-oil_5rpm}
+LIVE=${LIVE:-rk3}
+LIVE_CAP=${LIVE_CAP:-3.2e-3}
 mkdir -p "$OUT"
 cd "$(dirname "$0")/.."
 has() { [[ " $PARTS " == *" $1 "* ]]; }
@@ -41,5 +47,32 @@ if has oil; then
     tail -n 4 "$OUT/oil_rk3_s$seed.txt"
     warp-tumbler analyze "$OUT/oil_rk3_s$seed.h5" 2>&1 | tail -n 25 | tee "$OUT/oil_rk3_s$seed.analysis.txt"
     rm -f "$OUT/oil_rk3_s$seed.h5"  # too large to bring back; the analysis stays
+  done
+fi
+if has live; then
+  for scheme in $LIVE; do
+    for seed in $SEEDS; do
+      name="${SCENE}_live_${scheme}_s$seed"
+      sed "s/^seed = 1$/seed = $seed/; s/^time_step = .*$/time_step = $LIVE_CAP/" "configs/$SCENE.toml" > "$OUT/$name.toml"
+      printf 'time_scheme = "%s"\nstep_control = "live"\n' "$scheme" >> "$OUT/$name.toml"  # [liquid] is the last table
+      [ "$scheme" = rk3 ] && echo 'cfl_number = 1.7' >> "$OUT/$name.toml"
+      start=$(date +%s)
+      timeout 560 warp-tumbler simulate "$OUT/$name.toml" --out "$OUT/$name.h5" --quiet > "$OUT/$name.txt" 2>&1
+      echo "$SCENE live $scheme seed $seed cap $LIVE_CAP: exit $? wall $(( $(date +%s) - start )) s"
+      tail -n 3 "$OUT/$name.txt"
+      python3 - "$OUT/$name.h5" <<'PY' | tee "$OUT/$name.steps.txt"
+import sys, h5py, numpy as np
+with h5py.File(sys.argv[1], "r") as f:
+    s = f["snapshots"]
+    dt, t = s["fluid_time_step"][1:], s["time"][1:]
+    print(f"recorded window {t[0]:.2f}-{t[-1]:.2f} s: fluid step mean {dt.mean()*1e3:.3f} ms (time-weighted "
+          f"{len(dt) / np.sum(1.0 / dt) * 1e3:.3f}), min {dt.min()*1e3:.3f}, max {dt.max()*1e3:.3f} ms; "
+          f"rejections {int(s['fluid_step_rejections'][-1])}; worst dt/limit {float(s['fluid_worst_step_ratio'][-1]):.3f}; "
+          f"wall {float(s['wall_time'][-1]):.1f} s")
+PY
+      warp-tumbler analyze "$OUT/$name.h5" 2>&1 | tail -n 25 > "$OUT/$name.analysis.txt"
+      tail -n 12 "$OUT/$name.analysis.txt"
+      rm -f "$OUT/$name.h5"
+    done
   done
 fi

@@ -355,7 +355,8 @@ LIM_DT_ADVECTION = wp.constant(2)  # Euler, AB2: 2 / max over cells of (1 - alph
 LIM_WORST_RATIO = wp.constant(3)  # largest dt / limit seen since the record was reset (sticky)
 LIM_VIOLATIONS = wp.constant(4)  # number of checks that found dt above a limit (sticky)
 LIM_NONFINITE = wp.constant(5)  # number of checks that found a NaN or Inf (sticky)
-LIMITS_COUNT = 6
+LIM_PEAK_RATE = wp.constant(6)  # largest 1 / limit seen since reset_peak_rate [1/s] (live step control reads it)
+LIMITS_COUNT = 7
 
 # Where each scheme's stability region (amplification |g(z)| <= 1, z = lambda dt) meets the real and
 # the imaginary axis. Central differences on the staggered grid put the eigenvalues of advection in
@@ -475,8 +476,10 @@ def stability_limits(h: float, dt: float, cfl: float, scheme: int, extrema: wp.a
     limits[LIM_DT_CFL] = dt_cfl
     limits[LIM_DT_VISCOUS] = dt_viscous
     limits[LIM_DT_ADVECTION] = dt_advection
-    ratio = dt / wp.min(dt_cfl, wp.min(dt_viscous, dt_advection))
+    smallest = wp.min(dt_cfl, wp.min(dt_viscous, dt_advection))
+    ratio = dt / smallest
     limits[LIM_WORST_RATIO] = wp.max(limits[LIM_WORST_RATIO], ratio)
+    limits[LIM_PEAK_RATE] = wp.max(limits[LIM_PEAK_RATE], 1.0 / smallest)
     if ratio > 1.0:
         limits[LIM_VIOLATIONS] = limits[LIM_VIOLATIONS] + 1.0
     if extrema[EXT_NONFINITE] > 0.0:
@@ -487,6 +490,12 @@ def stability_limits(h: float, dt: float, cfl: float, scheme: int, extrema: wp.a
 @wp.kernel
 def init_extrema(extrema: wp.array(dtype=wp.float32)):
     reset_extrema(extrema)
+
+
+@wp.kernel
+def reset_peak_rate(limits: wp.array(dtype=wp.float32)):
+    """One thread: start the record of the smallest limit over the next stretch of steps."""
+    limits[LIM_PEAK_RATE] = 0.0
 
 
 @wp.kernel

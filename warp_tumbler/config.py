@@ -194,13 +194,24 @@ class LiquidConfig:
     cells_per_diameter: float = param(10.0, unit="", ge=2.0, le=64.0,
                                       doc="d/h; h is then adjusted so the drum width is whole cells")
     margin_cells: int = param(3, ge=1, le=64, doc="cells between the drum and the grid's box walls")
-    time_step: float = param(unit="s", gt=0.0, doc="fluid step; DEM substeps fill it evenly")
+    time_step: float = param(unit="s", gt=0.0, doc="fluid step (step_control = \"live\": the largest); DEM "
+                                                    "substeps fill it evenly")
     adapt_time_step: bool = param(False, doc="true: a time_step above the explicit limits known before the run "
                                              "is lowered to 0.8 of the smallest (a warning), and a run that "
                                              "stops on the limits goes on from its last checkpoint at 0.8 of the "
                                              "step the worst check allowed (a warning; up to 5 times per command; "
                                              "the file's /scene time_step_changes records it); false: refused, "
                                              "and such a run stops")
+    step_control: str = param("fixed", choices=("fixed", "live"),
+                              doc="\"fixed\": one fluid step for the whole run; \"live\": each snapshot interval's "
+                                  "step follows the explicit limits the device measured over the interval two "
+                                  "before (step_safety of the smallest, at most time_step, growing at most "
+                                  "1.25 times per interval), an interval that trips a limit redone from its start "
+                                  "at a shorter step; the file's snapshots/fluid_time_step records it (euler or "
+                                  "rk3; docs/METHOD.md sec. 3)")
+    step_safety: float = param(0.8, gt=0.0, le=1.0,
+                               doc="step_control = \"live\": the step is at most this share of the smallest "
+                                   "explicit limit measured")
     time_scheme: str = param("euler", choices=("euler", "ab2", "rk3"),
                              doc="forward Euler (the seed's), Adams-Bashforth 2, or Wray's three-stage Runge-Kutta "
                                  "(a projection and the coupling in every stage; stable to a Courant number of "
@@ -461,6 +472,9 @@ def _check_scene(cfg: Config) -> None:
     if cfg.liquid is not None and cfg.liquid.direct_forcing and cfg.liquid.body_retraction > 0.0:
         raise ConfigError(f"[liquid] body_retraction = {cfg.liquid.body_retraction!r}: only for coupling = \"seed\" "
                           "(direct forcing moves the spheres by Newton's equations, not by a fit of a forced body)")
+    if cfg.liquid is not None and cfg.liquid.step_control == "live" and cfg.liquid.time_scheme == "ab2":
+        raise ConfigError("[liquid] step_control = \"live\": needs time_scheme = \"euler\" or \"rk3\" (AB2's "
+                          "extrapolation assumes equal steps)")
     if cfg.liquid is not None and cfg.liquid.time_scheme == "rk3" and not cfg.liquid.direct_forcing:
         raise ConfigError("[liquid] time_scheme = \"rk3\": needs coupling = \"direct\" (the seed's volume forcing and "
                           "rigid fit are a one-stage scheme)")

@@ -93,6 +93,7 @@ class LiquidStepper(GraphStepper):
         self.fluid_dt = float(fluid_dt)
         self.substeps_per_fluid_step = substeps_per_fluid_step
         self.use_graph = use_graph
+        self._graphs = {}  # fluid step [DEM substeps] -> its block's graph, the present one's excepted
         self.phase_timer = None  # benchmarks: name -> context manager, see _phase
         self.stage_span = 1.0  # the share of fluid_dt the stage being recorded advances
         self._init_prescribed(cfg.particles.prescribed_velocity)
@@ -238,8 +239,11 @@ class LiquidStepper(GraphStepper):
                                              device=self.device)
         # the weight less buoyancy per step (the liquid's hydrostatic share): what P3 adds for the
         # unforced shell, and what a touching sphere keeps with hydrodynamics_in_contact = false
+        self._set_buoyant_gravity_step()
+
+    def _set_buoyant_gravity_step(self):
         buoyancy = 1.0 - self.fluid_density / self.particle_density
-        self.buoyant_gravity_step = tuple(buoyancy * g * self.fluid_dt for g in cfg.scene.gravity)
+        self.buoyant_gravity_step = tuple(buoyancy * g * self.fluid_dt for g in self.cfg.scene.gravity)
 
     # -- pieces -----------------------------------------------------------------------------------
 
@@ -509,6 +513,24 @@ class LiquidStepper(GraphStepper):
         a, b = self.fluid_states
         self._fluid_step(a, b)
         self._fluid_step(b, a)
+
+    def set_fluid_substeps(self, substeps: int):
+        """Make the fluid step `substeps` DEM substeps (a multiple of substep_multiple): the blocks
+        launched next are that step's, each step's graph captured once and kept."""
+        if substeps == self.substeps_per_fluid_step:
+            return
+        if self.graph is not None:
+            self._graphs[self.substeps_per_fluid_step] = self.graph
+        self.substeps_per_fluid_step = substeps
+        self.fluid_dt = substeps * self.model.dt
+        self._set_buoyant_gravity_step()
+        self.graph = self._graphs.get(substeps)
+
+    def advance_blocks(self, blocks: list[tuple[int, int]]):
+        """Advance by (fluid step [DEM substeps], blocks) in turn (live step control); launches only."""
+        for substeps, count in blocks:
+            self.set_fluid_substeps(substeps)
+            self.advance(count)
 
     # -- the rest of the DEMStepper interface Simulation uses ---------------------------------------
 

@@ -638,6 +638,8 @@ class StabilityReport:
     """Checks that found dt above a limit."""
     nonfinite_checks: int = 0
     """Checks that found a NaN or Inf face velocity, density or viscosity (sticky)."""
+    peak_rate: float = 0.0
+    """Largest 1 / min(limits) [1/s] of the checks since the last reset_peak_rate (0: none ran)."""
 
     @classmethod
     def from_host(cls, lim: np.ndarray) -> "StabilityReport":
@@ -649,6 +651,7 @@ class StabilityReport:
             worst_ratio=float(lim[gk.LIM_WORST_RATIO]),
             violations=int(lim[gk.LIM_VIOLATIONS]),
             nonfinite_checks=int(lim[gk.LIM_NONFINITE]),
+            peak_rate=float(lim[gk.LIM_PEAK_RATE]),
         )
 
     @property
@@ -818,6 +821,10 @@ class FluidSolver:
 
     def reset_stability(self) -> None:
         self._limits.zero_()
+
+    def reset_peak_rate(self) -> None:
+        """Start the record of the smallest limit (StabilityReport.peak_rate) anew, in stream order."""
+        wp.launch(gk.reset_peak_rate, dim=1, inputs=[self._limits], device=self.device)
 
     def record_arrays(self) -> dict:
         """name -> device array of what the solver carries from step to step outside the FluidState

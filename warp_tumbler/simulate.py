@@ -238,6 +238,9 @@ def record(sim, writer, logger, rerun_target, *, out: Path, quiet: bool, device:
             where = (f"resuming at t = {sim.stepper.time():.4g} s (snapshot slot {sim.snapshot_index} of "
                      f"{plan.last_snapshot}) in" if resumed else "->")
             liquid = f", fluid dt = {plan.fluid_dt:.3e} s" if cfg.is_liquid else ""
+            if plan.live:
+                liquid = (f", fluid dt live from {plan.fluid_dt:.3e} s up to "
+                          f"{plan.max_substeps_per_fluid_step * plan.dt:.3e} s")
             print(f"warp-tumbler: {cfg.scene.name} on {device} ({wp.get_device(device).name}): "
                   f"{cfg.particles.count} spheres, dt = {plan.dt:.3e} s (contact time / "
                   f"{plan.contact_time / plan.dt:.1f}){liquid}, {plan.snapshot_count} snapshots every "

@@ -18,6 +18,7 @@ Guards (docs/FORMAT.md, "Robustness"):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 import time as wallclock
@@ -44,6 +45,16 @@ RUNAWAY_IMPACT_OVERLAP = 0.1
 MAX_GRID_CELLS = 2**31 - 1
 
 
+class _IntervalRejected(Exception):
+    """A snapshot interval's check found its fluid step above a limit (live step control): it is
+    redone from its start. error: what stops the run if it cannot be; peak_rate: the interval's
+    largest 1/limit [1/s]."""
+
+    def __init__(self, error: "SimulationError", peak_rate: float):
+        super().__init__(str(error))
+        self.error, self.peak_rate = error, peak_rate
+
+
 class SimulationError(RuntimeError):
     """The run cannot go on (a device flag was raised); the output written so far is kept.
     fluid_time_step: for a fluid step past an explicit limit, the shorter step [s] to go on with."""
@@ -68,6 +79,10 @@ class RunPlan:
     fluid_dt: float | None = None  # liquid step [s] (= DEM substeps_per_fluid_step * dt); None when dry
     substeps_per_fluid_step: int | None = None
     notes: tuple = ()  # what the plan changed from the scene (an adapted fluid step), for the user
+    # [liquid] step_control = "live": the fluid step is a whole number of rungs of this many DEM
+    # substeps, at most max_substeps_per_fluid_step; fluid_dt is the first interval's. None: fixed
+    fluid_step_grain: int | None = None
+    max_substeps_per_fluid_step: int | None = None
 
     @property
     def block_time(self) -> float:
@@ -76,6 +91,15 @@ class RunPlan:
     @property
     def snapshot_count(self) -> int:
         return self.last_snapshot - self.first_snapshot + 1
+
+    @property
+    def substeps_per_snapshot(self) -> int:
+        return self.substeps_per_block * self.blocks_per_snapshot
+
+    @property
+    def live(self) -> bool:
+        """Whether the fluid step follows the measured limits ([liquid] step_control = "live")."""
+        return self.fluid_step_grain is not None
 
 
 def liquid_step_limits(cfg: Config, grid) -> dict[str, tuple[float, str]]:
@@ -153,6 +177,10 @@ def plan_run(cfg: Config, duration: float | None = None) -> RunPlan:
             raise ConfigError(f"[liquid] cells_per_diameter = {cfg.liquid.cells_per_diameter!r}: a grid of "
                               f"{nx} x {ny} x {nz} = {grid.cell_count} cells, more than the kernels' 32-bit cell "
                               "index allows")
+        if cfg.liquid.step_control == "live":
+            return _live_plan(cfg, grid, dt_max, RunPlan(
+                dt=dt_max, substeps_per_block=0, blocks_per_snapshot=0, snapshot_interval=interval,
+                first_snapshot=first, last_snapshot=last, contact_time=t_c, checkpoint_every=checkpoint_every))
         time_step, notes = _liquid_time_step(cfg, grid)
         blocks_per_snapshot = math.ceil(interval / (FLUID_STEPS_PER_BLOCK * time_step) - 1e-9)
         fluid_dt = interval / (FLUID_STEPS_PER_BLOCK * blocks_per_snapshot)
@@ -181,6 +209,42 @@ def plan_run(cfg: Config, duration: float | None = None) -> RunPlan:
     return RunPlan(dt=dt, substeps_per_block=block, blocks_per_snapshot=blocks_per_snapshot,
                    snapshot_interval=dt * block * blocks_per_snapshot, first_snapshot=first,
                    last_snapshot=last, contact_time=t_c, checkpoint_every=checkpoint_every)
+
+
+def _live_plan(cfg: Config, grid, dem_dt_max: float, outline: RunPlan) -> RunPlan:
+    """The plan of a live-controlled fluid step: the DEM step as close to its limit as a snapshot
+    interval of an even number of rungs allows (one rung no longer than [liquid] time_step), the
+    first fluid step [liquid] step_safety of the limits known in advance, the largest time_step."""
+    from warp_tumbler.coupling import FLUID_STEPS_PER_BLOCK, substep_multiple
+
+    liquid, interval = cfg.liquid, outline.snapshot_interval
+    grain = substep_multiple(liquid.time_scheme)
+    pair = FLUID_STEPS_PER_BLOCK * grain
+    dt_limit = min(dem_dt_max, liquid.time_step / grain)
+    per_interval = pair * math.ceil(interval / (pair * dt_limit) - 1e-9)
+    dt = float(np.float32(interval / per_interval))
+    if dt > dt_limit:
+        per_interval += pair
+        dt = float(np.float32(interval / per_interval))
+    rung_time, rungs = grain * dt, per_interval // pair
+    name, (limit, how) = min(liquid_step_limits(cfg, grid).items(), key=lambda item: item[1][0])
+    if rung_time > limit:
+        raise ConfigError(f"[liquid] step_control = \"live\": the shortest fluid step, {grain} DEM steps of "
+                          f"{dt:.3g} s, is above the {name} limit {how} = {limit:.3g} s")
+    max_rung = max(1, min(rungs, math.floor(liquid.time_step / rung_time + 1e-9)))
+    first = max(1, min(max_rung, math.floor(min(liquid.time_step, liquid.step_safety * limit) / rung_time + 1e-9)))
+    first = math.ceil(rungs / math.ceil(rungs / first))  # the longest step of the first interval's even split
+    notes = ()
+    if liquid.step_safety * limit < liquid.time_step:
+        notes = (f"[liquid] step_control = \"live\": starting at {first * rung_time:.3g} s ({liquid.step_safety} of "
+                 f"the {name} limit {how} = {limit:.3g} s), at most {max_rung * rung_time:.3g} s",)
+    # the fill settles in blocks of whole rungs, as many as fit in [run] substeps_per_launch
+    per_block = max([d for d in range(1, rungs + 1) if rungs % d == 0 and pair * d <= cfg.run.substeps_per_launch],
+                    default=1)
+    return dataclasses.replace(
+        outline, dt=dt, substeps_per_block=pair * per_block, blocks_per_snapshot=rungs // per_block,
+        snapshot_interval=dt * per_interval, fluid_dt=first * grain * dt, substeps_per_fluid_step=first * grain,
+        notes=notes, fluid_step_grain=grain, max_substeps_per_fluid_step=max_rung * grain)
 
 
 def runaway_speed_limit(cfg: Config, *, initial_speed: float = 0.0, initial_overlap: float = 0.0) -> float:
@@ -269,11 +333,15 @@ class SlotReadout:
                      for name, a in {**self.every_slot, **self.recorded_only}.items()}
         self.event = wp.Event(self.device) if self.device.is_cuda else None
         self.pending: bool | None = None  # whether the enqueued read-out is a recorded slot's; None: none
+        # live step control reads the smallest limit of each interval: its record starts anew here
+        self.reset_peak_rate = liquid is not None and sim.control is not None
 
     def enqueue(self, *, recorded: bool):
         """Issue this slot's read-out on the device's stream (launches and copies only)."""
         for name, array in self.every_slot.items():
             wp.copy(self.host[name], array)
+        if self.reset_peak_rate:
+            self.liquid.solver.reset_peak_rate()
         if recorded:
             wp.copy(self.host["contact_total"], self.dem.enqueue_contact_count())
             self.dem.enqueue_take_max_overlap(self.host["max_overlap"])
@@ -357,6 +425,17 @@ class Simulation:
         for stepper in dem_steppers:  # before any block is captured
             stepper.speed_limit = self.speed_limit
         self._dem_steppers = dem_steppers
+        self.control = None
+        if self.plan.live:
+            from warp_tumbler.step_control import LiveStepControl
+
+            plan, grain = self.plan, self.plan.fluid_step_grain
+            self.control = LiveStepControl(grain=grain, dem_dt=plan.dt,
+                                           pairs_per_interval=plan.substeps_per_snapshot // (2 * grain),
+                                           max_rung=plan.max_substeps_per_fluid_step // grain,
+                                           safety=cfg.liquid.step_safety,
+                                           first_rung=plan.substeps_per_fluid_step // grain)
+        self._interval_starts = {}  # live: point parity -> the device copy a rejected interval is redone from
         self.fill_info: FillInfo | None = None
         self.substeps_done = 0
         self.snapshot_index = 0  # the slot the state is at: time = snapshot_index * snapshot_interval
@@ -579,6 +658,10 @@ class Simulation:
                             pressure_residual=stats.relative_residual,
                             pressure_unconverged_solves=stats.unconverged_solves,
                             fluid_worst_step_ratio=StabilityReport.from_host(readout["stability_record"]).worst_ratio)
+        if self.control is not None:
+            point = int(readout["step_counter"][0]) // self.plan.substeps_per_snapshot
+            snapshot.update(fluid_time_step=self.control.fluid_time_step(point),
+                            fluid_step_rejections=self.control.rejections)
         return snapshot
 
     def checkpoint_arrays(self) -> dict:
@@ -591,6 +674,8 @@ class Simulation:
         arrays["dem/max_overlap"] = self.state.max_overlap
         if self.cfg.is_liquid:
             arrays.update({f"liquid/{name}": array for name, array in self.stepper.checkpoint_arrays().items()})
+        if self.control is not None:
+            arrays["step_control/record"] = self.control.record
         return arrays
 
     def checkpoint_fields(self) -> dict:
@@ -630,6 +715,8 @@ class Simulation:
             if self.cfg.is_liquid:
                 self.stepper.fluid.has_tendency.zero_()
         self._slot_done = True
+        if self.control is not None:
+            self.control.load(self.control.record.numpy())
         if self.cfg.is_liquid:  # the solves the earlier run already counted (and said)
             self._unconverged_seen = self.stepper.pressure_stats().unconverged_solves
         self.wall_time_offset = float(progress["wall_time"])
@@ -649,6 +736,9 @@ class Simulation:
             fields["pressure_residual"] = ((), "f4")
             fields["fluid_worst_step_ratio"] = ((), "f4")
             fields["pressure_unconverged_solves"] = ((), "i4")
+        if self.control is not None:
+            fields["fluid_time_step"] = ((), "f8")
+            fields["fluid_step_rejections"] = ((), "i4")
         return fields
 
     def is_checkpoint_slot(self, k: int) -> bool:
@@ -684,7 +774,11 @@ class Simulation:
             wait_after_launch = slot is not None and overlap_writes and async_readout and not last and not slot[1]
             pending = None  # this slot's snapshot, handed to on_snapshot once the next slot is launched
             if slot is not None and not wait_after_launch:
-                pending = self._finish_slot(start, *slot, on_snapshot=on_snapshot, on_checkpoint=on_checkpoint)
+                try:
+                    pending = self._finish_slot(start, k, *slot, on_snapshot=on_snapshot, on_checkpoint=on_checkpoint)
+                except _IntervalRejected as rejected:
+                    self._redo_interval(k, rejected)
+                    continue
                 self._slot_done = True
             if progress is not None:
                 progress.running(k * plan.snapshot_interval, plan.last_snapshot * plan.snapshot_interval)
@@ -695,28 +789,41 @@ class Simulation:
                 break
             # launches only: on CUDA the device runs the next slot while the host writes this one
             # (the snapshot holds host copies; on the CPU the launches run before returning)
-            self.stepper.advance(plan.blocks_per_snapshot)
-            self.substeps_done += plan.blocks_per_snapshot * plan.substeps_per_block
+            self._advance_interval(k)
+            self.substeps_done += plan.substeps_per_snapshot
             self.snapshot_index = k + 1
             self._slot_done = False
             if wait_after_launch:
                 # slot k's read-out, while the device runs slot k + 1. A flag of slot k raised here
                 # stops the run with the device a slot further, which is fine: nothing of slot k is
                 # handed over, the last checkpoint (a synchronous slot with clear flags) stands
-                pending = self._finish_slot(start, *slot, on_snapshot=on_snapshot, on_checkpoint=on_checkpoint)
+                try:
+                    pending = self._finish_slot(start, k, *slot, on_snapshot=on_snapshot,
+                                                on_checkpoint=on_checkpoint)
+                except _IntervalRejected as rejected:
+                    self._redo_interval(k, rejected)
+                    continue
             if pending is not None:
                 on_snapshot(pending)
         wp.synchronize_device(self.device)
 
-    def _finish_slot(self, start: float, recorded: bool, checkpoint: bool, *, on_snapshot,
+    def _finish_slot(self, start: float, point: int, recorded: bool, checkpoint: bool, *, on_snapshot,
                      on_checkpoint) -> dict | None:
-        """Wait for the enqueued read-out of a slot, check its flags (SimulationError: nothing of the
-        slot is handed over) and build its snapshot. A checkpoint slot (the device still at it) hands
-        its snapshot over and writes its checkpoint here; otherwise the snapshot is returned for
-        on_snapshot (None when the slot is not recorded)."""
+        """Wait for the enqueued read-out of slot `point`, check its flags (SimulationError: nothing of
+        the slot is handed over; _IntervalRejected: the interval to it is to be redone) and build its
+        snapshot. A checkpoint slot (the device still at it) hands its snapshot over and writes its
+        checkpoint here; otherwise the snapshot is returned for on_snapshot (None when the slot is
+        not recorded)."""
         readout = self.readout.wait()
         wall = self.wall_time_offset + wallclock.perf_counter() - start
-        self.check_flags(during=f"running (t = {self.readout_time(readout):.4g} s)", readout=readout)
+        try:
+            self.check_flags(during=f"running (t = {self.readout_time(readout):.4g} s)", readout=readout)
+        except SimulationError as e:
+            if self.control is None or e.fluid_time_step is None:  # not a step above a limit
+                raise
+            raise _IntervalRejected(e, self._peak_rate(readout)) from None
+        if self.control is not None:
+            self.control.accept(point, self._peak_rate(readout))
         snapshot = None
         if recorded:
             snapshot = self.snapshot_from(readout)
@@ -728,6 +835,52 @@ class Simulation:
                 snapshot = None
             on_checkpoint(self.progress_record(wall))
         return snapshot
+
+    # -- live step control -------------------------------------------------------------------------
+
+    @staticmethod
+    def _peak_rate(readout: dict) -> float:
+        from warp_tumbler.fluid import StabilityReport
+
+        return StabilityReport.from_host(readout["stability_record"]).peak_rate
+
+    def _advance_interval(self, point: int):
+        """Launch the snapshot interval from `point`: the plan's blocks, or (live) the controller's
+        fluid step, the interval's start kept on the device first."""
+        if self.control is None:
+            self.stepper.advance(self.plan.blocks_per_snapshot)
+            return
+        self._keep_interval_start(point)
+        self.stepper.advance_blocks(self.control.blocks_for(point))
+
+    def _state_arrays(self) -> dict:
+        """name -> device array of what a step reads (the checkpoint's, less the controller's record)."""
+        return {name: a for name, a in self.checkpoint_arrays().items() if not name.startswith("step_control/")}
+
+    def _keep_interval_start(self, point: int):
+        """Copy the state at `point` on the device (launches only). Two are kept: with the
+        asynchronous read-out the interval after a rejected one is already running."""
+        kept = self._interval_starts.get(point % 2)
+        if kept is None:
+            kept = self._interval_starts[point % 2] = {
+                "arrays": {name: wp.empty_like(a) for name, a in self._state_arrays().items() if a.size}}
+        for name, array in self._state_arrays().items():
+            if array.size:
+                wp.copy(kept["arrays"][name], array)
+        kept.update(point=point, substeps_done=self.substeps_done)
+
+    def _redo_interval(self, point: int, rejected: _IntervalRejected):
+        """The interval to `point` tripped a limit: put its start back and go on from there at the
+        controller's shorter step; SimulationError when one rung was already too long."""
+        if self.control.reject(point, rejected.peak_rate) is None:
+            raise rejected.error
+        kept = self._interval_starts.get((point - 1) % 2)
+        if kept is None or kept["point"] != point - 1:
+            raise RuntimeError(f"no copy of the state at slot {point - 1} to redo the interval from")
+        for name, array in self._state_arrays().items():
+            if array.size:
+                wp.copy(array, kept["arrays"][name])
+        self.snapshot_index, self._slot_done, self.substeps_done = point - 1, True, kept["substeps_done"]
 
     # -- metadata ----------------------------------------------------------------------------------
 
@@ -749,6 +902,7 @@ class Simulation:
                 "checkpoint_interval": plan.checkpoint_every * plan.snapshot_interval,
                 "speed_limit": self.speed_limit,
                 "skin": m.skin,
+                **({"max_fluid_dt": plan.max_substeps_per_fluid_step * plan.dt} if plan.live else {}),
                 **({"fluid_dt": plan.fluid_dt, "substeps_per_fluid_step": plan.substeps_per_fluid_step,
                     "liquid_density": cfg.liquid.density, "liquid_viscosity": cfg.liquid.dynamic_viscosity,
                     "grid_shape": np.asarray(self.stepper.grid.shape), "grid_spacing": self.stepper.grid.spacing,
