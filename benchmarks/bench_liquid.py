@@ -97,6 +97,7 @@ def main(argv=None):
     for item in args.set:
         key, _, value = item.partition("=")
         overrides[key.strip()] = tomllib.loads(f"v = {value.strip()}")["v"]
+    overrides.setdefault("liquid.step_control", "fixed")  # the cost of one step: a live scene's at its time_step
     cfg = load_config(args.scene, overrides)
     sim = Simulation(cfg, device=device)
     t0 = time.perf_counter()

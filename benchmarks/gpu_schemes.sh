@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The liquid's time schemes on a GPU, in parts (PARTS):
-#   cost     bench_liquid on oil_5rpm: Euler at the scene's 0.4 ms, RK3 at 1.2 and 1.6 ms (cfl_number 1.7)
+#   cost     bench_liquid on oil_5rpm, each at a fixed step: Euler at 0.4 ms, RK3 at 1.2 and 1.6 ms (cfl_number 1.7)
 #   tencate  ten Cate E3 and E4 at d/h 10 with RK3, nu dt/h^2 0.2, 0.1, 0.05, 0.02 (Euler's rows: gpu_coupling.sh dt)
-#   oil      the whole oil_5rpm protocol with RK3 at STEP (default 1.6 ms) for fill SEEDS (default 1), then analyze
+#   oil      the whole oil_5rpm protocol with RK3 at a fixed STEP (default 1.6 ms) for fill SEEDS (default 1), then analyze
 #   live     the whole protocol of SCENE (default oil_5rpm) with [liquid] step_control = "live" for each scheme in
 #            LIVE (default "rk3"), the step at most LIVE_CAP (default 3.2 ms), for fill SEEDS; then the steps taken
 #            over the recorded window and analyze
@@ -18,10 +18,20 @@ LIVE_CAP=${LIVE_CAP:-3.2e-3}
 mkdir -p "$OUT"
 cd "$(dirname "$0")/.."
 has() { [[ " $PARTS " == *" $1 "* ]]; }
+# scene SRC DST SEED STEP SCHEME CONTROL: an oil scene with its fill seed, fluid step, scheme and step
+# control replaced ([liquid] is the file's last table, so the keys are appended there)
+scene() {
+  sed -e "s/^seed = 1$/seed = $3/" -e "s/^time_step = .*$/time_step = $4/" \
+      -e '/^time_scheme = /d' -e '/^cfl_number = /d' -e '/^step_control = /d' "configs/$1.toml" > "$2"
+  printf 'time_scheme = "%s"\nstep_control = "%s"\n' "$5" "$6" >> "$2"
+  [ "$5" = rk3 ] && echo 'cfl_number = 1.7' >> "$2"
+  return 0
+}
 nvidia-smi --query-gpu=name,clocks.sm,clocks.mem --format=csv,noheader
 RK3=(--set 'liquid.time_scheme="rk3"' --set liquid.cfl_number=1.7)
 if has cost; then
   timeout 120 python3 benchmarks/bench_liquid.py --scene oil_5rpm --warm 0.2 --measure 0.4 --out "$OUT/schemes_cost.jsonl" \
+    --set 'liquid.time_scheme="euler"' --set liquid.cfl_number=0.5 --set liquid.time_step=4.0e-4 \
     2>&1 | grep -v "^RESULT" | tail -n 3
   for step in 1.2e-3 1.6e-3; do
     timeout 120 python3 benchmarks/bench_liquid.py --scene oil_5rpm --warm 0.2 --measure 0.4 "${RK3[@]}" \
@@ -37,12 +47,9 @@ if has tencate; then
 fi
 if has oil; then
   for seed in $SEEDS; do
-    scene="$OUT/oil_5rpm_rk3_seed$seed.toml"
-    sed "s/^seed = 1$/seed = $seed/" configs/oil_5rpm.toml > "$scene"
-    printf 'time_scheme = "rk3"\ncfl_number = 1.7\n' >> "$scene"  # [liquid] is the file's last table
-    sed -i "s/^time_step = 4.0e-4$/time_step = $STEP/" "$scene"
+    scene oil_5rpm "$OUT/oil_5rpm_rk3_seed$seed.toml" "$seed" "$STEP" rk3 fixed
     start=$(date +%s)
-    timeout 560 warp-tumbler simulate "$scene" --out "$OUT/oil_rk3_s$seed.h5" --quiet > "$OUT/oil_rk3_s$seed.txt" 2>&1
+    timeout 560 warp-tumbler simulate "$OUT/oil_5rpm_rk3_seed$seed.toml" --out "$OUT/oil_rk3_s$seed.h5" --quiet > "$OUT/oil_rk3_s$seed.txt" 2>&1
     echo "oil_5rpm rk3 seed $seed step $STEP: exit $? wall $(( $(date +%s) - start )) s"
     tail -n 4 "$OUT/oil_rk3_s$seed.txt"
     warp-tumbler analyze "$OUT/oil_rk3_s$seed.h5" 2>&1 | tail -n 25 | tee "$OUT/oil_rk3_s$seed.analysis.txt"
@@ -53,9 +60,7 @@ if has live; then
   for scheme in $LIVE; do
     for seed in $SEEDS; do
       name="${SCENE}_live_${scheme}_s$seed"
-      sed "s/^seed = 1$/seed = $seed/; s/^time_step = .*$/time_step = $LIVE_CAP/" "configs/$SCENE.toml" > "$OUT/$name.toml"
-      printf 'time_scheme = "%s"\nstep_control = "live"\n' "$scheme" >> "$OUT/$name.toml"  # [liquid] is the last table
-      [ "$scheme" = rk3 ] && echo 'cfl_number = 1.7' >> "$OUT/$name.toml"
+      scene "$SCENE" "$OUT/$name.toml" "$seed" "$LIVE_CAP" "$scheme" live
       start=$(date +%s)
       timeout 560 warp-tumbler simulate "$OUT/$name.toml" --out "$OUT/$name.h5" --quiet > "$OUT/$name.txt" 2>&1
       echo "$SCENE live $scheme seed $seed cap $LIVE_CAP: exit $? wall $(( $(date +%s) - start )) s"

@@ -28,14 +28,27 @@ OIL_LIQUID_SPEED = {2.0: 0.52, 5.0: 0.52, 20.0: 0.87}
 
 @pytest.mark.parametrize("name", [n for n in builtin_scene_names() if n.startswith("oil_")])
 def test_oil_scenes_leave_the_advection_check_room_for_their_flow(name):
-    """The device checks dt <= 2 nu / |u|^2 every fluid step over the liquid's share of the grid
+    """Fixed Euler steps: the device checks dt <= 2 nu / |u|^2 every fluid step over the liquid's share of the grid
     (kernels/grid.py stability_extrema; the beads' interiors, reset to rigid motion every step, do
     not count), and a run stops where it trips. A shipped oil scene's step must let the liquid reach
     the fastest speed measured at its drum speed (2 rpm taking 5 rpm's: its avalanches are the
     larger) with 5% to spare: at 0.4 ms oil_20rpm tripped at t = 1.07 s, and at 0.2 ms at 8 s."""
     cfg = load_config(name)
     speed = 1.05 * OIL_LIQUID_SPEED[cfg.drum.rotation_rpm]
-    assert cfg.liquid.time_step <= 2.0 * cfg.liquid.kinematic_viscosity / speed**2
+    nu = cfg.liquid.kinematic_viscosity
+    if cfg.liquid.step_control == "fixed":
+        assert cfg.liquid.time_step <= 2.0 * nu / speed**2
+        return
+    # a live RK3 step follows the measured limit; its shortest step (one rung of DEM substeps)
+    # must pass RK3's diamond with every component at that speed, so the controller always has one
+    from warp_tumbler.coupling import fluid_grid_for
+    from warp_tumbler.kernels import grid as gk
+    from warp_tumbler.simulation import plan_run
+
+    assert cfg.liquid.time_scheme == "rk3"
+    h, plan = fluid_grid_for(cfg).spacing, plan_run(cfg)
+    diamond = 1.0 / (3.0 * speed / (gk.IMAGINARY_EXTENT_RK3 * h) + 12.0 * nu / (gk.REAL_EXTENT_RK3 * h * h))
+    assert plan.fluid_step_grain * plan.dt < 0.5 * diamond
 
 
 @pytest.mark.parametrize("rpm", [2, 5, 20])

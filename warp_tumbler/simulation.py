@@ -234,17 +234,13 @@ def _live_plan(cfg: Config, grid, dem_dt_max: float, outline: RunPlan) -> RunPla
     max_rung = max(1, min(rungs, math.floor(liquid.time_step / rung_time + 1e-9)))
     first = max(1, min(max_rung, math.floor(min(liquid.time_step, liquid.step_safety * limit) / rung_time + 1e-9)))
     first = math.ceil(rungs / math.ceil(rungs / first))  # the longest step of the first interval's even split
-    notes = ()
-    if liquid.step_safety * limit < liquid.time_step:
-        notes = (f"[liquid] step_control = \"live\": starting at {first * rung_time:.3g} s ({liquid.step_safety} of "
-                 f"the {name} limit {how} = {limit:.3g} s), at most {max_rung * rung_time:.3g} s",)
     # the fill settles in blocks of whole rungs, as many as fit in [run] substeps_per_launch
     per_block = max([d for d in range(1, rungs + 1) if rungs % d == 0 and pair * d <= cfg.run.substeps_per_launch],
                     default=1)
     return dataclasses.replace(
         outline, dt=dt, substeps_per_block=pair * per_block, blocks_per_snapshot=rungs // per_block,
         snapshot_interval=dt * per_interval, fluid_dt=first * grain * dt, substeps_per_fluid_step=first * grain,
-        notes=notes, fluid_step_grain=grain, max_substeps_per_fluid_step=max_rung * grain)
+        fluid_step_grain=grain, max_substeps_per_fluid_step=max_rung * grain)
 
 
 def runaway_speed_limit(cfg: Config, *, initial_speed: float = 0.0, initial_overlap: float = 0.0) -> float:

@@ -159,7 +159,9 @@ def oil_window(*, device: str, cells_per_diameter: float = 10.0, time_step: floa
                scene: str = "oil_5rpm") -> dict:
     """The drum spun up over 0.1 s from the settled bed, liquid at rest; `window` s later the sphere
     velocities (value) are compared by the suite against its reference setting's."""
-    cfg = load_config(scene, {"liquid.cells_per_diameter": cells_per_diameter, "liquid.time_step": time_step,
+    # the suite's scheme: forward Euler at a fixed step (the scene's own may differ)
+    cfg = load_config(scene, {"liquid.time_scheme": "euler", "liquid.step_control": "fixed", "liquid.cfl_number": 0.5,
+                              "liquid.cells_per_diameter": cells_per_diameter, "liquid.time_step": time_step,
                               "contact.steps_per_contact_time": steps_per_contact_time,
                               "liquid.pressure_tolerance": pressure_tolerance, "fill.settle": False,
                               "drum.spin_up_time": 0.1, "run.duration": window,
