@@ -556,7 +556,8 @@ class Simulation:
                 worst = e.report.worst_ratio
                 hint, shorter = "", None
                 if math.isfinite(worst) and worst > 1.0:
-                    shorter = LIQUID_STEP_SAFETY * self.plan.fluid_dt / worst
+                    # the stepper's step: a live one's is no longer the plan's first
+                    shorter = LIQUID_STEP_SAFETY * self.stepper.fluid_dt / worst
                     hint = (f" to {shorter:.3g} s or less ({LIQUID_STEP_SAFETY} of "
                             f"the step the worst check allowed; the flow may grow faster still)")
                 raise SimulationError(f"while {during}: {e}; lower [liquid] time_step{hint}",
