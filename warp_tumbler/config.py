@@ -81,11 +81,6 @@ class DrumConfig:
         """Drum speed after spin-up [rad/s]."""
         return self.rotation_rpm * 2.0 * math.pi / 60.0
 
-    @property
-    def turn_time(self) -> float:
-        """Time of one drum revolution at full speed [s] (inf for a drum at rest)."""
-        return math.inf if self.rotation_rpm == 0.0 else 60.0 / abs(self.rotation_rpm)
-
 
 @dataclass(frozen=True, kw_only=True)
 class ParticlesConfig:

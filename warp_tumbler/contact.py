@@ -23,11 +23,6 @@ def contact_time(stiffness_normal: float, effective_mass: float, restitution: fl
     return math.pi / (omega_0 * math.sqrt(1.0 - zeta**2))
 
 
-def max_overlap_estimate(stiffness_normal: float, effective_mass: float, impact_speed: float) -> float:
-    """Peak overlap of an undamped linear contact hit at `impact_speed` [m]: v sqrt(m_eff / kappa_n)."""
-    return impact_speed * math.sqrt(effective_mass / stiffness_normal)
-
-
 def lubrication_relaxation_time(*, viscosity: float, effective_mass: float, effective_radius: float,
                                 min_gap: float) -> float:
     """Shortest relaxation time m_eff / c of the normal relative speed in a lubrication film [s]: at the

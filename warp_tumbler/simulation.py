@@ -615,15 +615,11 @@ class Simulation:
                             f"{tuple(int(c) for c in index)}, at {_point(where)} m")
         return "the liquid (flagged by a step, not in the current fields)"
 
-    def _outside_drum(self, position: np.ndarray | None = None) -> np.ndarray:
-        """Indices of spheres whose centre is outside the drum (they can only get there through a wall):
-        of `position` [m] (N, 3), a host copy, or of the device's now."""
-        x = self.state.position.numpy() if position is None else position
+    def _outside_drum(self, x: np.ndarray) -> np.ndarray:
+        """Indices of spheres whose centre is outside the drum (they can only get there through a wall),
+        of the positions x [m] (N, 3), a host copy."""
         drum = self.cfg.drum
         return np.flatnonzero((np.hypot(x[:, 0], x[:, 1]) > drum.radius) | (x[:, 2] < 0.0) | (x[:, 2] > drum.width))
-
-    def escaped_count(self) -> int:
-        return int(self._outside_drum().size)
 
     # -- snapshots and checkpoints -------------------------------------------------------------------
 
