@@ -18,7 +18,6 @@ Guards (docs/FORMAT.md, "Robustness"):
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 import time as wallclock
@@ -178,9 +177,8 @@ def plan_run(cfg: Config, duration: float | None = None) -> RunPlan:
                               f"{nx} x {ny} x {nz} = {grid.cell_count} cells, more than the kernels' 32-bit cell "
                               "index allows")
         if cfg.liquid.step_control == "live":
-            return _live_plan(cfg, grid, dt_max, RunPlan(
-                dt=dt_max, substeps_per_block=0, blocks_per_snapshot=0, snapshot_interval=interval,
-                first_snapshot=first, last_snapshot=last, contact_time=t_c, checkpoint_every=checkpoint_every))
+            return _live_plan(cfg, grid, dt_max, first_snapshot=first, last_snapshot=last, contact_time=t_c,
+                              checkpoint_every=checkpoint_every)
         time_step, notes = _liquid_time_step(cfg, grid)
         blocks_per_snapshot = math.ceil(interval / (FLUID_STEPS_PER_BLOCK * time_step) - 1e-9)
         fluid_dt = interval / (FLUID_STEPS_PER_BLOCK * blocks_per_snapshot)
@@ -211,13 +209,14 @@ def plan_run(cfg: Config, duration: float | None = None) -> RunPlan:
                    last_snapshot=last, contact_time=t_c, checkpoint_every=checkpoint_every)
 
 
-def _live_plan(cfg: Config, grid, dem_dt_max: float, outline: RunPlan) -> RunPlan:
+def _live_plan(cfg: Config, grid, dem_dt_max: float, **slots) -> RunPlan:
     """The plan of a live-controlled fluid step: the DEM step as close to its limit as a snapshot
     interval of an even number of rungs allows (one rung no longer than [liquid] time_step), the
-    first fluid step [liquid] step_safety of the limits known in advance, the largest time_step."""
+    first fluid step [liquid] step_safety of the limits known in advance, the largest time_step.
+    slots: the RunPlan fields that do not depend on the steps (first and last snapshot, ...)."""
     from warp_tumbler.coupling import FLUID_STEPS_PER_BLOCK, substep_multiple
 
-    liquid, interval = cfg.liquid, outline.snapshot_interval
+    liquid, interval = cfg.liquid, cfg.output.snapshot_interval
     grain = substep_multiple(liquid.time_scheme)
     pair = FLUID_STEPS_PER_BLOCK * grain
     dt_limit = min(dem_dt_max, liquid.time_step / grain)
@@ -237,8 +236,8 @@ def _live_plan(cfg: Config, grid, dem_dt_max: float, outline: RunPlan) -> RunPla
     # the fill settles in blocks of whole rungs, as many as fit in [run] substeps_per_launch
     per_block = max([d for d in range(1, rungs + 1) if rungs % d == 0 and pair * d <= cfg.run.substeps_per_launch],
                     default=1)
-    return dataclasses.replace(
-        outline, dt=dt, substeps_per_block=pair * per_block, blocks_per_snapshot=rungs // per_block,
+    return RunPlan(
+        **slots, dt=dt, substeps_per_block=pair * per_block, blocks_per_snapshot=rungs // per_block,
         snapshot_interval=dt * per_interval, fluid_dt=first * grain * dt, substeps_per_fluid_step=first * grain,
         fluid_step_grain=grain, max_substeps_per_fluid_step=max_rung * grain)
 
@@ -330,7 +329,7 @@ class SlotReadout:
         self.event = wp.Event(self.device) if self.device.is_cuda else None
         self.pending: bool | None = None  # whether the enqueued read-out is a recorded slot's; None: none
         # live step control reads the smallest limit of each interval: its record starts anew here
-        self.reset_peak_rate = liquid is not None and sim.control is not None
+        self.reset_peak_rate = sim.control is not None
 
     def enqueue(self, *, recorded: bool):
         """Issue this slot's read-out on the device's stream (launches and copies only)."""
@@ -425,12 +424,7 @@ class Simulation:
         if self.plan.live:
             from warp_tumbler.step_control import LiveStepControl
 
-            plan, grain = self.plan, self.plan.fluid_step_grain
-            self.control = LiveStepControl(grain=grain, dem_dt=plan.dt,
-                                           pairs_per_interval=plan.substeps_per_snapshot // (2 * grain),
-                                           max_rung=plan.max_substeps_per_fluid_step // grain,
-                                           safety=cfg.liquid.step_safety,
-                                           first_rung=plan.substeps_per_fluid_step // grain)
+            self.control = LiveStepControl.for_plan(self.plan, safety=cfg.liquid.step_safety)
         self._interval_starts = {}  # live: point parity -> the device copy a rejected interval is redone from
         self.fill_info: FillInfo | None = None
         self.substeps_done = 0
@@ -853,13 +847,12 @@ class Simulation:
     def _keep_interval_start(self, point: int):
         """Copy the state at `point` on the device (launches only). Two are kept: with the
         asynchronous read-out the interval after a rejected one is already running."""
+        arrays = {name: a for name, a in self._state_arrays().items() if a.size}
         kept = self._interval_starts.get(point % 2)
         if kept is None:
-            kept = self._interval_starts[point % 2] = {
-                "arrays": {name: wp.empty_like(a) for name, a in self._state_arrays().items() if a.size}}
-        for name, array in self._state_arrays().items():
-            if array.size:
-                wp.copy(kept["arrays"][name], array)
+            kept = self._interval_starts[point % 2] = {"arrays": {name: wp.empty_like(a) for name, a in arrays.items()}}
+        for name, array in arrays.items():
+            wp.copy(kept["arrays"][name], array)
         kept.update(point=point, substeps_done=self.substeps_done)
 
     def _redo_interval(self, point: int, rejected: _IntervalRejected):

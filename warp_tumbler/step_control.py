@@ -44,6 +44,14 @@ class LiveStepControl:
         self.record = wp.zeros(RECORD_SIZE, dtype=wp.float64, device="cpu")
         """The state a resumed run needs (its checkpoint's step_control/record), as of the last accepted point."""
 
+    @classmethod
+    def for_plan(cls, plan, *, safety: float) -> "LiveStepControl":
+        """The controller of a live RunPlan (simulation._live_plan), starting at its first step."""
+        grain = plan.fluid_step_grain
+        return cls(grain=grain, dem_dt=plan.dt, pairs_per_interval=plan.substeps_per_snapshot // (2 * grain),
+                   max_rung=plan.max_substeps_per_fluid_step // grain, safety=safety,
+                   first_rung=plan.substeps_per_fluid_step // grain)
+
     @property
     def rung_time(self) -> float:
         """One rung [s]."""
