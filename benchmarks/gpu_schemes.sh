@@ -2,10 +2,12 @@
 # The liquid's time schemes on a GPU, in parts (PARTS):
 #   cost     bench_liquid on oil_5rpm, each at a fixed step: Euler at 0.4 ms, RK3 at 1.2 and 1.6 ms (cfl_number 1.7)
 #   tencate  ten Cate E3 and E4 at d/h 10 with RK3, nu dt/h^2 0.2, 0.1, 0.05, 0.02 (Euler's rows: gpu_coupling.sh dt)
-#   oil      the whole oil_5rpm protocol with RK3 at a fixed STEP (default 1.6 ms) for fill SEEDS (default 1), then analyze
+#   oil      the whole protocol of SCENE (default oil_5rpm) with RK3 at a fixed STEP (default 1.6 ms) for fill SEEDS
+#            (default 1), then analyze
 #   live     the whole protocol of SCENE (default oil_5rpm) with [liquid] step_control = "live" for each scheme in
 #            LIVE (default "rk3"), the step at most LIVE_CAP (default 3.2 ms), for fill SEEDS; then the steps taken
 #            over the recorded window and analyze
+# REPORT=1 also draws each run's report (analyze --report) and brings its figures back as NAME.report.tgz.
 # There: source /tmp/devwarp/use.sh && PARTS="cost tencate" bash benchmarks/gpu_schemes.sh; results in $OUT
 set -uo pipefail
 OUT=${OUT:-/tmp/bench-out}
@@ -27,6 +29,16 @@ scene() {
   [ "$5" = rk3 ] && echo 'cfl_number = 1.7' >> "$2"
   return 0
 }
+# analyze NAME: Table 1 of $OUT/NAME.h5 into NAME.analysis.txt; with REPORT=1 also the report's figures
+# (the liquid's mid-plane, the seed's Fig. 5) as NAME.report.tgz; the run file is too large to bring back
+analyze() {
+  local report=()
+  [ "${REPORT:-0}" = 1 ] && report=(--report "$OUT/$1.report")
+  warp-tumbler analyze "$OUT/$1.h5" "${report[@]}" 2>&1 | tail -n 25 > "$OUT/$1.analysis.txt"
+  tail -n 12 "$OUT/$1.analysis.txt"
+  if [ -d "$OUT/$1.report" ]; then tar -czf "$OUT/$1.report.tgz" -C "$OUT" "$1.report" && rm -rf "$OUT/$1.report"; fi
+  rm -f "$OUT/$1.h5"
+}
 nvidia-smi --query-gpu=name,clocks.sm,clocks.mem --format=csv,noheader
 RK3=(--set 'liquid.time_scheme="rk3"' --set liquid.cfl_number=1.7)
 if has cost; then
@@ -47,13 +59,13 @@ if has tencate; then
 fi
 if has oil; then
   for seed in $SEEDS; do
-    scene oil_5rpm "$OUT/oil_5rpm_rk3_seed$seed.toml" "$seed" "$STEP" rk3 fixed
+    name="${SCENE}_rk3_fixed_s$seed"
+    scene "$SCENE" "$OUT/$name.toml" "$seed" "$STEP" rk3 fixed
     start=$(date +%s)
-    timeout 560 warp-tumbler simulate "$OUT/oil_5rpm_rk3_seed$seed.toml" --out "$OUT/oil_rk3_s$seed.h5" --quiet > "$OUT/oil_rk3_s$seed.txt" 2>&1
-    echo "oil_5rpm rk3 seed $seed step $STEP: exit $? wall $(( $(date +%s) - start )) s"
-    tail -n 4 "$OUT/oil_rk3_s$seed.txt"
-    warp-tumbler analyze "$OUT/oil_rk3_s$seed.h5" 2>&1 | tail -n 25 | tee "$OUT/oil_rk3_s$seed.analysis.txt"
-    rm -f "$OUT/oil_rk3_s$seed.h5"  # too large to bring back; the analysis stays
+    timeout 560 warp-tumbler simulate "$OUT/$name.toml" --out "$OUT/$name.h5" --quiet > "$OUT/$name.txt" 2>&1
+    echo "$SCENE rk3 seed $seed step $STEP: exit $? wall $(( $(date +%s) - start )) s"
+    tail -n 4 "$OUT/$name.txt"
+    analyze "$name"
   done
 fi
 if has live; then
@@ -75,9 +87,7 @@ with h5py.File(sys.argv[1], "r") as f:
           f"rejections {int(s['fluid_step_rejections'][-1])}; worst dt/limit {float(s['fluid_worst_step_ratio'][-1]):.3f}; "
           f"wall {float(s['wall_time'][-1]):.1f} s")
 PY
-      warp-tumbler analyze "$OUT/$name.h5" 2>&1 | tail -n 25 > "$OUT/$name.analysis.txt"
-      tail -n 12 "$OUT/$name.analysis.txt"
-      rm -f "$OUT/$name.h5"
+      analyze "$name"
     done
   done
 fi
