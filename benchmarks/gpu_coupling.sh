@@ -4,6 +4,10 @@
 #   dt_seed  the same with the seed's coupling at nu dt/h^2 0.1 and 0.01
 #   dh       ten Cate E4 and E3 at nu dt/h^2 0.02, d/h 6, 8, 12, 16 (direct forcing; 10 is in dt)
 #   cost     bench_liquid on oil_5rpm with each coupling
+#   box      ten Cate E3 and E4 in their own box ([liquid] container = "box"): d/h 6-16 at nu dt/h^2 0.02, and
+#            d/h 10 at 0.1 and 0.01
+#   towed    the towed sphere at d/h 10 across nu dt/h^2: Re 0.5 (D = 4 d, Euler; 0.1, 0.05, 0.02), Re 10 and 50
+#            (D = 6 d, RK3, whose step is free of Euler's central-advection cap; 0.1, 0.05, 0.02, 0.01)
 # There: source /tmp/devwarp/use.sh && PARTS="dt" bash benchmarks/gpu_coupling.sh; results in $OUT/coupling.jsonl
 set -uo pipefail
 OUT=${OUT:-/tmp/bench-out}
@@ -30,11 +34,26 @@ if has dh; then
       > /dev/null 2>"$OUT/err_dh_$case.txt"
   done
 fi
+if has box; then
+  for case in E3 E4; do
+    timeout 150 $B --case $case --set container=box --viscous-number 0.02 --cells-per-diameter 6 8 10 12 16 \
+      > /dev/null 2>"$OUT/err_box_$case.txt"
+    timeout 60 $B --case $case --set container=box --viscous-number 0.1 0.01 --cells-per-diameter 10 \
+      > /dev/null 2>>"$OUT/err_box_$case.txt"
+  done
+fi
+if has towed; then
+  D="python3 bench_drag.py --cells-per-diameter 10 --out $OUT/towed.jsonl"
+  timeout 150 $D --reynolds 0.5 --tube-ratio 4 --travel 4 --window 2 --viscous-number 0.1 0.05 0.02 --max-wall 130 \
+    2>&1 | grep -v "^RESULT" | tail -n 4
+  timeout 150 $D --reynolds 10 50 --tube-ratio 6 --travel 8 --window 3 --time-scheme rk3 \
+    --viscous-number 0.1 0.05 0.02 0.01 --max-wall 130 2>&1 | grep -v "^RESULT" | tail -n 9
+fi
 if has cost; then  # the oil drum's step: the seed's coupling and direct forcing on the same card
   for coupling in seed direct; do
     timeout 100 python3 bench_liquid.py --scene oil_5rpm --warm 0.2 --measure 0.2 --set liquid.coupling='"'$coupling'"' \
       --out "$OUT/cost.jsonl" 2>&1 | grep -v "^RESULT" | tail -n 4
   done
 fi
-python3 ten_cate_summary.py "$OUT/coupling.jsonl"
+[ -f "$OUT/coupling.jsonl" ] && python3 ten_cate_summary.py "$OUT/coupling.jsonl"
 tail -n 3 "$OUT"/err_*.txt 2>/dev/null | grep -v "^$" | tail -n 12

@@ -124,6 +124,11 @@ def test_impossible_scenes_are_refused():
     with pytest.raises(ConfigError, match=r"\[particles\] diameter = 0.05: must be smaller than \[drum\] width"):
         config_from_dict(data)
     data = base()
+    data["drum"]["rotation_rpm"] = 5.0
+    data["liquid"] = {"density": 919.0, "kinematic_viscosity": 7.0e-5, "time_step": 4.0e-4, "container": "box"}
+    with pytest.raises(ConfigError, match=r"\[liquid\] container = \"box\": needs \[drum\] rotation_rpm = 0 \(got 5.0"):
+        config_from_dict(data)
+    data = base()
     data["output"] = {"record_start": 5.0}
     with pytest.raises(ConfigError, match=r"\[output\] record_start = 5.0: after the end of the run"):
         config_from_dict(data)

@@ -87,13 +87,24 @@ def test_rk3_settling_speed_barely_moves_with_a_four_times_larger_step(device):
     each of its three stages): the speed 0.18 s after release at nu dt/h^2 = 0.16 and 0.04 differs
     by less than 3% (measured 1.8%; 0.16 -> 0.08 -> 0.04 -> 0.02: 0.04509, 0.04476, 0.04429,
     0.04396 m/s), where Euler moves 10.4% from 0.08 to 0.02 (the test above) and lies 6% above
-    RK3's answer at 0.02 even there (Euler 0.0460 m/s, its Richardson limit 0.0433)."""
+    RK3's answer at 0.02 even there (Euler 0.0460 m/s, its Richardson limit 0.0433).
+
+    In ten Cate's own container, [liquid] container = "box" (a square of side D where the drum is
+    the inscribed cylinder of diameter D), the side walls are further off in the corners'
+    directions, so the sphere meets less wall drag and settles faster, but only by a share of the
+    whole wall effect at d/D = 0.15 (measured +0.6% at nu dt/h^2 0.04; bound 5%)."""
     case = TEN_CATE_CASES["E3"]
-    speeds = [speed_at(settle_in_container(case, device=device, cells_per_diameter=4.0, viscous_number=number,
-                                           duration=0.2, liquid={"time_scheme": "rk3", "cfl_number": 1.7}), 0.18)
-              for number in (0.16, 0.04)]
-    assert speeds[1] > 0.3 * case.peak_speed
-    assert abs(speeds[0] / speeds[1] - 1.0) < 0.03, speeds
+    rk3 = {"time_scheme": "rk3", "cfl_number": 1.7}
+    runs = {(number, container): settle_in_container(case, device=device, cells_per_diameter=4.0,
+                                                     viscous_number=number, duration=0.2,
+                                                     liquid={**rk3, "container": container})
+            for number, container in ((0.16, "drum"), (0.04, "drum"), (0.16, "box"))}
+    speeds = {key: speed_at(r, 0.18) for key, r in runs.items()}
+    assert speeds[0.04, "drum"] > 0.3 * case.peak_speed
+    assert abs(speeds[0.16, "drum"] / speeds[0.04, "drum"] - 1.0) < 0.03, speeds
+    box, drum = runs[0.16, "box"]["grid"], runs[0.16, "drum"]["grid"]
+    assert box[2] == drum[2] and box[0] < drum[0]  # the same h; the box has no margin around the drum
+    assert 0.0 < speeds[0.16, "box"] / speeds[0.16, "drum"] - 1.0 < 0.05, speeds
 
 
 def test_a_liquid_run_recorded_before_the_coupling_key_resumes_with_the_seeds():

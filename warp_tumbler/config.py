@@ -189,6 +189,12 @@ class LiquidConfig:
     cells_per_diameter: float = param(10.0, unit="", ge=2.0, le=64.0,
                                       doc="d/h; h is then adjusted so the drum width is whole cells")
     margin_cells: int = param(3, ge=1, le=64, doc="cells between the drum and the grid's box walls")
+    container: str = param("drum", choices=("drum", "box"),
+                           doc="what holds the liquid: \"drum\", the drum's cylinder (its markers and the body "
+                               "outside it) and end plates; \"box\", the grid's box alone, its walls no-slip and at "
+                               "rest, its side the drum's diameter rounded up to whole cells (margin_cells unused): "
+                               "for a sphere settling clear of the side walls, as in ten Cate et al. 2002; the "
+                               "spheres' contacts still meet the cylinder, so the drum must be at rest")
     time_step: float = param(unit="s", gt=0.0, doc="fluid step (step_control = \"live\": the largest); DEM "
                                                     "substeps fill it evenly")
     adapt_time_step: bool = param(False, doc="true: a time_step above the explicit limits known before the run "
@@ -473,6 +479,9 @@ def _check_scene(cfg: Config) -> None:
     if cfg.liquid is not None and cfg.liquid.time_scheme == "rk3" and not cfg.liquid.direct_forcing:
         raise ConfigError("[liquid] time_scheme = \"rk3\": needs coupling = \"direct\" (the seed's volume forcing and "
                           "rigid fit are a one-stage scheme)")
+    if cfg.liquid is not None and cfg.liquid.container == "box" and cfg.drum.rotation_rpm != 0.0:
+        raise ConfigError(f"[liquid] container = \"box\": needs [drum] rotation_rpm = 0 (got {cfg.drum.rotation_rpm!r}; "
+                          "the box's walls are at rest)")
     if cfg.lubrication.enabled and cfg.liquid is None:
         raise ConfigError("[lubrication] enabled = true: needs a [liquid] table (lubrication acts in liquid only)")
     if cfg.output.record_start > cfg.run.duration:

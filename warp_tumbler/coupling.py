@@ -67,11 +67,13 @@ def drum_body_fraction(grid: FluidGrid, *, axis: int, drum_radius: float) -> np.
 
 
 def fluid_grid_for(cfg: Config) -> FluidGrid:
-    """The drum's bounding box with h close to d / cells_per_diameter and the width whole cells."""
+    """The drum's bounding box with h close to d / cells_per_diameter and the width whole cells; for
+    container = "box" the box itself holds the liquid, so it has no margin."""
     liquid = cfg.liquid
     cells_across_width = max(2, round(cfg.drum.width * liquid.cells_per_diameter / cfg.particles.diameter))
+    margin = 0 if liquid.container == "box" else liquid.margin_cells
     return FluidGrid.for_drum(diameter=cfg.drum.diameter, width=cfg.drum.width,
-                              cells_across_width=cells_across_width, margin_cells=liquid.margin_cells)
+                              cells_across_width=cells_across_width, margin_cells=margin)
 
 
 class LiquidStepper(GraphStepper):
@@ -136,11 +138,14 @@ class LiquidStepper(GraphStepper):
         """Passes of the sphere markers per fluid step (multi-direct forcing); the drum's markers make one
         with the seed's coupling and take part in every pass with direct forcing."""
         self._init_near_contact(cfg)
-        self.drum_markers = MarkerSet.for_drum(radius=cfg.drum.radius, width=cfg.drum.width, spacing=h,
-                                               layer_thickness=h, device=self.device)
+        # container = "box": the grid's walls hold the liquid; the cylinder forces nothing
+        self.drum_forced = liquid.container == "drum"
+        self.drum_markers = (MarkerSet.for_drum(radius=cfg.drum.radius, width=cfg.drum.width, spacing=h,
+                                                layer_thickness=h, device=self.device) if self.drum_forced else None)
         self.force = FaceField.zeros(self.grid, device=self.device)
         self.fluid_share = FaceField.zeros(self.grid, device=self.device)
-        outside = [drum_body_fraction(self.grid, axis=a, drum_radius=cfg.drum.radius) for a in range(3)]
+        outside = [drum_body_fraction(self.grid, axis=a, drum_radius=cfg.drum.radius) if self.drum_forced
+                   else np.zeros(self.grid.face_shape(a)) for a in range(3)]
         self.drum_fraction = FaceField(**{name: wp.array(share, dtype=wp.float32, device=self.device)
                                           for name, share in zip("xyz", outside)})
         # B, the drum's body. The seed blends each face towards the drum's motion by its share
@@ -383,9 +388,11 @@ class LiquidStepper(GraphStepper):
         if self.dry_contacts:  # the motion after P1's contacts, kept in P3 by spheres that touch
             wp.copy(self.velocity_after_contacts, s.velocity)
             wp.copy(self.angular_velocity_after_contacts, s.angular_velocity)
-        self._drive_drum_body(fluid_state)
-        self.ib.update_markers(markers=self.drum_markers, wall_omega=self.solver.wall_angular_velocity)
-        sets = [self.drum_markers]
+        sets = []
+        if self.drum_forced:
+            self._drive_drum_body(fluid_state)
+            self.ib.update_markers(markers=self.drum_markers, wall_omega=self.solver.wall_angular_velocity)
+            sets.append(self.drum_markers)
         if self.sphere_markers is not None:
             self.ib.update_markers(markers=self.sphere_markers, position=s.position, velocity=s.velocity,
                                    angular_velocity=s.angular_velocity)
@@ -480,6 +487,8 @@ class LiquidStepper(GraphStepper):
         """B (seed): the drum's body outside the cylinder turns rigidly (volume part), and the
         cylinder's markers drive the liquid's share of the faces they straddle to Omega x r (marker
         part)."""
+        if not self.drum_forced:
+            return
         self._drive_drum_body(fluid_state)
         self.ib.update_markers(markers=self.drum_markers, wall_omega=self.solver.wall_angular_velocity)
         self._marker_force(fluid_state, self.drum_markers)

@@ -6,6 +6,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+RK3_CFL = 1.7
+"""[liquid] cfl_number of an RK3 towed sphere, as the oil scenes run (RK3's bound is sqrt(3))."""
+
 
 def schiller_naumann(reynolds: float) -> float:
     """Drag coefficient of a sphere, C_D = 24/Re (1 + 0.15 Re^0.687) (Re up to ~800)."""
@@ -96,6 +99,8 @@ class TowedSphere:
     drag depends on it (docs/COUPLING.md), so a resolution sweep keeps it fixed."""
     coupling: str = "direct"
     """[liquid] coupling."""
+    time_scheme: str = "euler"
+    """[liquid] time_scheme; "rk3" runs at cfl_number RK3_CFL and its step obeys RK3's own region."""
     marker_retraction: float | None = None
     """[liquid] marker_retraction [cells] (None: the coupling's default)."""
     marker_passes: int | None = None
@@ -134,7 +139,12 @@ class TowedSphere:
         u = peak_speed_ratio U; with viscous_number, nu dt / h^2 = viscous_number below that cap."""
         h, nu = self.spacing, self.viscosity / self.fluid_density
         peak = self.peak_speed_ratio * self.speed
-        stable = self.step_safety * min(h * h / (6.0 * nu), 2.0 * nu / peak**2, 0.5 * h / peak)
+        if self.time_scheme == "rk3":  # advection and viscosity together (kernels/grid.py stability_limits)
+            from warp_tumbler.kernels.grid import REAL_EXTENT_RK3
+
+            stable = self.step_safety / (peak / (RK3_CFL * h) + 12.0 * nu / (REAL_EXTENT_RK3 * h * h))
+        else:
+            stable = self.step_safety * min(h * h / (6.0 * nu), 2.0 * nu / peak**2, 0.5 * h / peak)
         return stable if self.viscous_number is None else min(stable, self.viscous_number * h * h / nu)
 
     @property
@@ -160,6 +170,7 @@ class TowedSphere:
             "liquid": {"density": rho, "kinematic_viscosity": self.viscosity / rho,
                        "cells_per_diameter": self.cells_per_diameter, "margin_cells": 2, "time_step": dt,
                        "coupling": self.coupling, "body_retraction": self.body_retraction,
+                       "time_scheme": self.time_scheme, **({"cfl_number": RK3_CFL} if self.time_scheme == "rk3" else {}),
                        **({} if self.marker_retraction is None else {"marker_retraction": self.marker_retraction}),
                        **({} if self.marker_passes is None else {"marker_forcing_passes": self.marker_passes})},
             "run": {"duration": self.duration},

@@ -2,10 +2,10 @@
 Fluids 14, 4012), the standard test of a particle-resolved coupling (Breugem 2012; Kempe &
 Froehlich 2012). Built through the public config: the drum at rest, its axis vertical.
 
-ten Cate's box is 100 x 100 x 160 mm; here the container is the drum, a cylinder of 100 mm across
-and 160 mm high, so the side walls are up to 2^(1/2) closer in the corners' directions and the
-measured peak speeds are a reference within the wall effect's difference (a few per cent at
-d/D = 0.15), not an exact one. What needs no reference is how the answer moves with dt and h.
+ten Cate's box is 100 x 100 x 160 mm. By default the container is the drum, a cylinder of 100 mm
+across and 160 mm high, whose side walls are up to 2^(1/2) closer in the corners' directions;
+liquid={"container": "box"} gives their box: the grid's own no-slip walls, its side 100 mm
+rounded up to whole cells (within h/2 of it).
 """
 
 from __future__ import annotations
