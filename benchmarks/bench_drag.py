@@ -28,7 +28,7 @@ import warp as wp
 from bench_common import emit  # noqa: E402  (a sibling script module)
 
 from warp_tumbler.config import config_from_dict
-from warp_tumbler.coupling import fluid_grid_for
+from warp_tumbler.scene import fluid_grid_for
 from warp_tumbler.drag import TowedSphere, drag_coefficient, schiller_naumann, tube_drag_factor
 from warp_tumbler.kernels import coupling as ck
 from warp_tumbler.simulation import Simulation, SimulationError

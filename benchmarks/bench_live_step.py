@@ -58,7 +58,7 @@ def main() -> int:
         "capture_ms_each": [round(1e3 * t, 1) for _, t in captures],
         "step_ms_mean": 1e3 * float(steps.mean()), "step_ms_min": 1e3 * float(steps.min()),
         "step_ms_max": 1e3 * float(steps.max()), "rejections": int(snapshots[-1]["fluid_step_rejections"]),
-        "dem_dt": sim.plan.dt, "rung_s": sim.control.rung_time,
+        "dem_dt": sim.plan.dt, "rung_s": sim.step_control.rung_time,
     }
     print(json.dumps(result))
     return 0

@@ -10,6 +10,7 @@ import numpy as np
 
 from warp_tumbler.config import config_from_dict
 from warp_tumbler.model import build_model, dem_step_limits, make_state
+from warp_tumbler.scene import Control
 from warp_tumbler.stepper import DEMStepper
 
 DIAMETER = 0.0125  # m, the seed's beads
@@ -38,7 +39,8 @@ def make_stepper(cfg, position, velocity=None, angular_velocity=None, *, device=
     if steps_per_contact_time is not None:
         dt = t_c / steps_per_contact_time
     model = build_model(cfg, device=device, dt=dt)
-    state = make_state(model, np.asarray(position, float), velocity, angular_velocity)
+    state = make_state(model, np.asarray(position, float), velocity, angular_velocity,
+                       control=Control.from_config(cfg))
     return DEMStepper(model, state, substeps=substeps)
 
 

@@ -41,7 +41,7 @@ def test_oil_scenes_leave_the_advection_check_room_for_their_flow(name):
         return
     # a live RK3 step follows the measured limit; its shortest step (one rung of DEM substeps)
     # must pass RK3's diamond with every component at that speed, so the controller always has one
-    from warp_tumbler.coupling import fluid_grid_for
+    from warp_tumbler.scene import fluid_grid_for
     from warp_tumbler.kernels import grid as gk
     from warp_tumbler.simulation import plan_run
 

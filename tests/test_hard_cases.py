@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from warp_tumbler.config import config_from_dict, load_config
-from warp_tumbler.coupling import fluid_grid_for
+from warp_tumbler.scene import fluid_grid_for
 from warp_tumbler.drag import terminal_speed_in_tube
 from warp_tumbler.simulation import Simulation, SimulationError
 

@@ -18,6 +18,7 @@ from dem_helpers import DENSITY, DIAMETER, MASS, RADIUS, run_recording
 from warp_tumbler.config import ConfigError, config_from_dict
 from warp_tumbler.kernels import dem
 from warp_tumbler.model import Lubrication, build_model, dem_step_limits, make_contact_law, make_state
+from warp_tumbler.scene import Control
 from warp_tumbler.stepper import DEMStepper
 
 VISCOSITY = 0.1  # Pa s (Gondret's most viscous oil)
@@ -192,7 +193,7 @@ def test_substep_applies_equal_and_opposite_film_forces(device):
         gap = 0.5 * (model.lubrication.cutoff_gap if enabled else 3e-3)
         x = np.array([[0.0123, -0.0071, 0.05], [0.0123 + DIAMETER + gap, -0.0071, 0.05]])
         v = np.array([[speed, 0.0, 0.0], [-speed, 0.0, 0.0]], np.float32)
-        state = make_state(model, x, v)
+        state = make_state(model, x, v, control=Control.from_config(cfg))
         stepper = DEMStepper(model, state, substeps=400, use_graph=False)
         stepper.advance(1)
         results[enabled] = (state.velocity.numpy().copy(), state.max_overlap.numpy().max())
@@ -215,7 +216,8 @@ def test_neighbour_list_reaches_the_lubrication_cutoff(device):
         assert model.rebuild_distance == pytest.approx(0.05 * DIAMETER)
         assert model.skin == pytest.approx(0.2 * DIAMETER + model.lubrication_range)
         gap = 0.2 * DIAMETER + 0.5 * 2.0 * DIAMETER / 8.0  # travel skin + half the cutoff (2 h, h = d/8)
-        state = make_state(model, np.array([[0.0, 0.0, 0.05], [DIAMETER + gap, 0.0, 0.05]]))
+        state = make_state(model, np.array([[0.0, 0.0, 0.05], [DIAMETER + gap, 0.0, 0.05]]),
+                           control=Control.from_config(cfg))
         DEMStepper(model, state, substeps=2, use_graph=False)  # builds the list
         counts[enabled] = state.neighbour_count.numpy().tolist()
     assert counts == {True: [1, 1], False: [0, 0]}
@@ -266,7 +268,7 @@ def test_sphere_drains_the_film_to_a_wall_as_the_lubrication_ode(device):
     model = build_model(cfg, device=device, dt=dt)
     cutoff, min_gap = model.lubrication.cutoff_gap, 1e-3 * RADIUS
     gap0 = 0.9 * cutoff
-    stepper = DEMStepper(model, make_state(model, np.array([[0.0, 0.0, RADIUS + gap0]])), substeps=200)
+    stepper = DEMStepper(model, make_state(model, np.array([[0.0, 0.0, RADIUS + gap0]]), control=Control.from_config(cfg)), substeps=200)
     t, rec = run_recording(stepper, 0.25, fields=("position", "velocity"))
     gap = rec["position"][:, 0, 2] - RADIUS
     speed = -rec["velocity"][:, 0, 2]

@@ -7,6 +7,7 @@ import warp as wp
 from dem_helpers import DIAMETER, RADIUS, scene
 from warp_tumbler.kernels import dem as dem_kernels
 from warp_tumbler.model import build_model, dem_step_limits, make_state
+from warp_tumbler.scene import Control
 from warp_tumbler.stepper import DEMStepper
 
 
@@ -36,7 +37,7 @@ def test_cell_grid_list_equals_brute_force(solid_fraction, seed, device):
     radius = RADIUS * rng.uniform(0.7, 1.3, size=count)
     model.particle_radius = wp.array(radius, dtype=float, device=device)
     model.max_neighbours = 64
-    stepper = DEMStepper(model, make_state(model, position), substeps=2)
+    stepper = DEMStepper(model, make_state(model, position, control=Control.from_config(cfg)), substeps=2)
 
     r32 = radius.astype(np.float32).astype(np.float64)  # the kernels see float32 radii
     distance = np.linalg.norm(position[:, None] - position[None], axis=2)
@@ -60,7 +61,7 @@ def test_overflow_is_flagged(device):
     cfg = scene(count, drum_diameter=1.0, drum_width=1.0)
     model = build_model(cfg, device=device, dt=dem_step_limits(cfg)[1])
     model.max_neighbours = 4
-    stepper = DEMStepper(model, make_state(model, position), substeps=2)
+    stepper = DEMStepper(model, make_state(model, position, control=Control.from_config(cfg)), substeps=2)
     assert stepper.status()["neighbour_overflow"]
 
 
@@ -70,7 +71,7 @@ def test_contact_history_survives_rebuild(device):
     position = [[0.0, 0.0, 0.25], [0.999 * DIAMETER, 0.0, 0.25]]  # slightly overlapping
     velocity = [[0.0, 0.01, 0.0], [0.0, -0.01, 0.0]]  # sliding past each other
     model = build_model(cfg, device=device, dt=dem_step_limits(cfg)[1])
-    stepper = DEMStepper(model, make_state(model, position, velocity), substeps=2)
+    stepper = DEMStepper(model, make_state(model, position, velocity, control=Control.from_config(cfg)), substeps=2)
     stepper.advance(5)
     slot = int(np.nonzero(stepper.state.neighbour_partner.numpy()[:, 0] == 1)[0][0])
     before = stepper.state.tangential_spring.numpy()[slot, 0].copy()

@@ -15,7 +15,7 @@ from dem_helpers import simulate_with_a_kick
 
 from warp_tumbler.cli import main
 from warp_tumbler.config import ConfigError, builtin_scene_path, config_from_dict, load_config
-from warp_tumbler.coupling import fluid_grid_for
+from warp_tumbler.scene import fluid_grid_for
 from warp_tumbler.output import read_checkpoint
 from warp_tumbler.simulation import (
     LIQUID_STEP_SAFETY,

@@ -12,7 +12,7 @@ import pytest
 from warp_tumbler.cli import main
 from warp_tumbler.config import ConfigError, builtin_scene_path, load_config
 from warp_tumbler.simulation import Simulation, plan_run
-from warp_tumbler.step_control import GROWTH, LiveStepControl
+from warp_tumbler.step_control import LiveStepControl
 
 from test_resume import assert_same_run, interrupt_after
 
@@ -122,18 +122,18 @@ def run_live(cfg, *, first_rung=None, rungs=None, async_readout=True):
     controller starts there; rungs: point -> the interval's rung, taken instead of the controller's."""
     sim = Simulation(cfg, device="cpu")
     if first_rung is not None:
-        sim.control.rungs[-1] = first_rung
+        sim.step_control.rungs[-1] = first_rung
     taken = {}
-    choose = sim.control.blocks_for
+    choose = sim.step_control.blocks_for
 
     def blocks_for(point):
         if rungs is not None:
-            sim.control.rungs[point] = rungs[point]
+            sim.step_control.rungs[point] = rungs[point]
         blocks = choose(point)
-        taken[point] = sim.control.rungs[point]
+        taken[point] = sim.step_control.rungs[point]
         return blocks
 
-    sim.control.blocks_for = blocks_for
+    sim.step_control.blocks_for = blocks_for
     sim.settle()
     snapshots = []
     sim.run(on_snapshot=snapshots.append, overlap_writes=True, async_readout=async_readout)

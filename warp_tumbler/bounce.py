@@ -128,7 +128,7 @@ def bounce_scene(case: GondretCase, setup: BounceSetup) -> Config:
 
 def viscous_number(case: GondretCase, setup: BounceSetup) -> float:
     """nu dt / h^2 of the bounce's scene: the coupling's step dependence is set by it."""
-    from warp_tumbler.coupling import fluid_grid_for
+    from warp_tumbler.scene import fluid_grid_for
 
     cfg = bounce_scene(case, setup)
     return cfg.liquid.kinematic_viscosity * cfg.liquid.time_step / fluid_grid_for(cfg).spacing ** 2

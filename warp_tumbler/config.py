@@ -335,6 +335,17 @@ class Config:
     def is_liquid(self) -> bool:
         return self.liquid is not None
 
+    @property
+    def liquid_cells_across_width(self) -> int:
+        """The liquid grid's cells across the drum's width: h = width / this, close to
+        d / cells_per_diameter, so both end plates lie on grid planes (liquid scenes only)."""
+        return max(2, round(self.drum.width * self.liquid.cells_per_diameter / self.particles.diameter))
+
+    @property
+    def liquid_grid_spacing(self) -> float:
+        """h [m] of the liquid grid (liquid scenes only)."""
+        return self.drum.width / self.liquid_cells_across_width
+
 
 _REQUIRED_SECTIONS = ("drum", "particles", "run")
 

@@ -40,40 +40,20 @@ time is the liquid's force on the sphere (drag, tests/test_drag.py, benchmarks/b
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import math
 from fractions import Fraction
 
 import numpy as np
 import warp as wp
 
-from warp_tumbler.config import Config, ConfigError
-from warp_tumbler.fluid import STAGES, FaceField, FluidGrid, FluidModel, FluidSolver, PressureOptions
+from warp_tumbler.fluid import STAGES, FaceField, FluidSolver
 from warp_tumbler.kernels import coupling as ck
-from warp_tumbler.markers import CouplingOptions, ImmersedBoundary, MarkerSet, disc_rectangle_area
+from warp_tumbler.markers import ImmersedBoundary
 from warp_tumbler.model import Model, State
+from warp_tumbler.scene import LiquidScene
 from warp_tumbler.stepper import DEMStepper, GraphStepper
 
 FLUID_STEPS_PER_BLOCK = 2  # the two liquid states ping-pong
-
-
-def drum_body_fraction(grid: FluidGrid, *, axis: int, drum_radius: float) -> np.ndarray:
-    """Share of each `axis`-face control volume (a cube of edge h on the face) outside the cylinder
-    of radius R about the z axis, exact (the disc-square area), shape grid.face_shape(axis)."""
-    x, y, _ = grid.face_centres(axis)
-    h = grid.spacing
-    inside = disc_rectangle_area(drum_radius, x - 0.5 * h, x + 0.5 * h, y - 0.5 * h, y + 0.5 * h) / (h * h)
-    return np.clip(1.0 - inside, 0.0, 1.0)
-
-
-def fluid_grid_for(cfg: Config) -> FluidGrid:
-    """The drum's bounding box with h close to d / cells_per_diameter and the width whole cells; for
-    container = "box" the box itself holds the liquid, so it has no margin."""
-    liquid = cfg.liquid
-    cells_across_width = max(2, round(cfg.drum.width * liquid.cells_per_diameter / cfg.particles.diameter))
-    margin = 0 if liquid.container == "box" else liquid.margin_cells
-    return FluidGrid.for_drum(diameter=cfg.drum.diameter, width=cfg.drum.width,
-                              cells_across_width=cells_across_width, margin_cells=margin)
 
 
 class LiquidStepper(GraphStepper):
@@ -83,12 +63,12 @@ class LiquidStepper(GraphStepper):
     take_max_overlap, kinetic_energy) plus the liquid's read-outs.
     """
 
-    def __init__(self, cfg: Config, model: Model, state: State, *, fluid_dt: float, substeps_per_fluid_step: int,
-                 use_graph: bool = True, record_forcing: bool | None = None):
-        """record_forcing: keep the per-sphere forcing impulse (one more moment pass per step);
-        default on when spheres are prescribed."""
-        liquid = cfg.liquid
-        self.cfg = cfg
+    def __init__(self, liquid: LiquidScene, model: Model, state: State, *, fluid_dt: float,
+                 substeps_per_fluid_step: int, use_graph: bool = True, record_forcing: bool | None = None):
+        """liquid: the scene's liquid half (scene.build_liquid_scene). record_forcing: keep the
+        per-sphere forcing impulse (one more moment pass per step); default on when spheres are
+        prescribed."""
+        self.scene = liquid
         self.model = model
         self.state = state
         self.device = model.device
@@ -98,63 +78,39 @@ class LiquidStepper(GraphStepper):
         self._graphs = {}  # fluid step [DEM substeps] -> its block's graph, the present one's excepted
         self.phase_timer = None  # benchmarks: name -> context manager, see _phase
         self.stage_span = 1.0  # the share of fluid_dt the stage being recorded advances
-        self._init_prescribed(cfg.particles.prescribed_velocity)
+        self.prescribed, self.prescribed_velocity = liquid.prescribed, liquid.prescribed_velocity
+        self.prescribed_count = liquid.prescribed_count
+        self.prescribed_angular_velocity = wp.zeros(model.particle_count, dtype=wp.vec3, device=self.device)
+        self._start_prescribed()
         self.record_forcing = self.prescribed_count > 0 if record_forcing is None else bool(record_forcing)
         # P1: the DEM adds contact forces only; gravity acts on the mixture in the liquid solve
-        self.dem = DEMStepper(self._dem_model(), state, substeps=substeps_per_fluid_step, use_graph=False,
+        self.dem = DEMStepper(liquid.contact_model, state, substeps=substeps_per_fluid_step, use_graph=False,
                               gravity=(0.0, 0.0, 0.0))
 
-        self.grid = fluid_grid_for(cfg)
-        self.fluid_density = liquid.density
-        self.fluid_viscosity = liquid.dynamic_viscosity
-        self.particle_density = cfg.particles.density
-        self.direct = liquid.direct_forcing
-        """[liquid] coupling = "direct": markers only, on u~, and Newton-Euler for the spheres (the
-        module doc); False: the seed's hybrid forcing and rigid fit."""
-        # direct forcing: the spheres are not a dense fluid on the grid, so the liquid's density is uniform
-        self.mixture_particle_density = self.fluid_density if self.direct else self.particle_density
-        marker_retraction = liquid.sphere_marker_retraction
-        self.solver = FluidSolver(FluidModel(
-            grid=self.grid, gravity=tuple(cfg.scene.gravity), time_scheme=liquid.time_scheme,
-            cfl_number=liquid.cfl_number,
-            pressure=PressureOptions(method=liquid.pressure_method, tolerance=liquid.pressure_tolerance,
-                                     max_iterations=liquid.pressure_max_iterations,
-                                     smoothing_sweeps=liquid.pressure_smoothing_sweeps)), device=self.device)
+        self.grid = liquid.grid
+        self.fluid_density = liquid.fluid_density
+        self.fluid_viscosity = liquid.fluid_viscosity
+        self.particle_density = liquid.particle_density
+        self.direct = liquid.direct
+        self.mixture_particle_density = liquid.mixture_particle_density
+        self.solver = FluidSolver(liquid.fluid, device=self.device)
         self.fluid_states = [self.solver.state(density=self.fluid_density, viscosity=self.fluid_viscosity)
                              for _ in range(2)]
         radius = model.particle_radius.numpy().astype(np.float64)
         self.ib = ImmersedBoundary(self.grid, sphere_count=model.particle_count,
                                    max_radius=float(radius.max()) if radius.size else 0.0,
-                                   options=CouplingOptions(delta=liquid.delta_kernel, solid_fraction=liquid.solid_fraction,
-                                                           marker_retraction=marker_retraction),
-                                   device=self.device)
-        h = self.grid.spacing
-        self._init_body_retraction(cfg, radius)
-        self.sphere_markers = (MarkerSet.for_spheres(radius=radius, spacing=h,
-                                                     retraction=(marker_retraction + liquid.body_retraction) * h,
-                                                     device=self.device)
-                               if model.particle_count else None)
-        self.marker_passes = int(liquid.sphere_marker_passes)
-        """Passes of the sphere markers per fluid step (multi-direct forcing); the drum's markers make one
-        with the seed's coupling and take part in every pass with direct forcing."""
-        self._init_near_contact(cfg)
-        # container = "box": the grid's walls hold the liquid; the cylinder forces nothing
-        self.drum_forced = liquid.container == "drum"
-        self.drum_markers = (MarkerSet.for_drum(radius=cfg.drum.radius, width=cfg.drum.width, spacing=h,
-                                                layer_thickness=h, device=self.device) if self.drum_forced else None)
+                                   options=liquid.coupling, device=self.device)
+        self.forcing_radius = liquid.forcing_radius
+        self.forced_mass_share, self.forced_inertia_share = liquid.forced_mass_share, liquid.forced_inertia_share
+        self._set_buoyant_gravity_step()
+        self.sphere_markers = liquid.sphere_markers
+        self.marker_passes = liquid.marker_passes
+        self._init_near_contact()
+        self.drum_forced = liquid.drum_forced
+        self.drum_markers = liquid.drum_markers
+        self.drum_fraction, self.drum_body_share = liquid.drum_fraction, liquid.drum_body_share
         self.force = FaceField.zeros(self.grid, device=self.device)
         self.fluid_share = FaceField.zeros(self.grid, device=self.device)
-        outside = [drum_body_fraction(self.grid, axis=a, drum_radius=cfg.drum.radius) if self.drum_forced
-                   else np.zeros(self.grid.face_shape(a)) for a in range(3)]
-        self.drum_fraction = FaceField(**{name: wp.array(share, dtype=wp.float32, device=self.device)
-                                          for name, share in zip("xyz", outside)})
-        # B, the drum's body. The seed blends each face towards the drum's motion by its share
-        # outside the cylinder, and so, once per step, turns its cut faces more rigid the shorter
-        # the step. Direct forcing resets only the faces wholly outside (a projection: the same at
-        # any step) and leaves the cut faces to the cylinder's markers, as it does a sphere's.
-        self.drum_body_share = self.drum_fraction if not self.direct else FaceField(**{
-            name: wp.array((share >= 1.0 - 1e-6).astype(np.float32), dtype=wp.float32, device=self.device)
-            for name, share in zip("xyz", outside)})
         if self.direct:  # the markers drive every face they reach, so all of a spread lands
             for share in self.fluid_share.components:
                 share.fill_(1.0)
@@ -179,76 +135,36 @@ class LiquidStepper(GraphStepper):
 
     # -- prescribed spheres ---------------------------------------------------------------------------
 
-    def _init_prescribed(self, velocity):
-        """Per-sphere flag and motion of kinematic spheres (all of them when [particles]
-        prescribed_velocity is set), and their state started at that motion."""
-        n, dev = self.model.particle_count, self.device
-        flag = np.full(n, velocity is not None, dtype=np.int32)
-        target = np.tile(np.asarray(velocity if velocity is not None else (0.0, 0.0, 0.0), dtype=np.float32), (n, 1))
-        self.prescribed_count = int(flag.sum())
-        self.prescribed = wp.array(flag, dtype=wp.int32, device=dev)
-        self.prescribed_velocity = wp.array(target, dtype=wp.vec3, device=dev)
-        self.prescribed_angular_velocity = wp.zeros(n, dtype=wp.vec3, device=dev)
-        if self.prescribed_count:
-            held = flag.astype(bool)[:, None]
-            for name, value in (("velocity", target), ("angular_velocity", np.zeros_like(target))):
-                for array in (getattr(self.state, name), getattr(self.state, f"{name}_alt")):
-                    array.assign(np.where(held, value, array.numpy()).astype(np.float32))
-
-    def _dem_model(self) -> Model:
-        """The model the DEM substeps use: prescribed spheres infinitely heavy (zero inverse mass and
-        inertia), so contacts do not change their motion."""
+    def _start_prescribed(self):
+        """Kinematic spheres ([particles] prescribed_velocity) start at their given motion."""
         if not self.prescribed_count:
-            return self.model
-        free = self.prescribed.numpy() == 0
-        return dataclasses.replace(self.model, **{
-            name: wp.array(np.where(free, getattr(self.model, name).numpy(), 0.0), dtype=float, device=self.device)
-            for name in ("particle_inv_mass", "particle_inv_inertia")})
+            return
+        held = self.prescribed.numpy().astype(bool)[:, None]
+        target = self.prescribed_velocity.numpy()
+        for name, value in (("velocity", target), ("angular_velocity", np.zeros_like(target))):
+            for array in (getattr(self.state, name), getattr(self.state, f"{name}_alt")):
+                array.assign(np.where(held, value, array.numpy()).astype(np.float32))
 
-    def _init_near_contact(self, cfg: Config):
+    def _init_near_contact(self):
         """[liquid] exclusion_gap_cells, exclusion_volume, hydrodynamics_in_contact (config.py): the
         sphere forcing left out near walls and partners, and the liquid's force left out while
         touching (docs/VALIDATION.md, the Gondret bounces). Off by default: nothing is launched."""
-        liquid, s = cfg.liquid, self.state
-        self.exclusion_gap = liquid.exclusion_gap_cells * self.grid.spacing
-        self.dry_contacts = not liquid.hydrodynamics_in_contact and self.model.particle_count > 0
+        liquid, s = self.scene, self.state
+        self.exclusion_gap = liquid.exclusion_gap
+        self.dry_contacts = liquid.dry_contacts
         if self.exclusion_gap > 0.0 or self.dry_contacts:
             self.ib.set_near_surface_exclusion(
-                gap=self.exclusion_gap, volume=liquid.exclusion_volume and not self.direct, drum_radius=cfg.drum.radius,
-                drum_width=cfg.drum.width, position=s.position, radius=self.model.particle_radius,
-                neighbour_partner=s.neighbour_partner, neighbour_count=s.neighbour_count)
+                gap=self.exclusion_gap, volume=liquid.exclusion_volume and not self.direct,
+                drum_radius=liquid.drum_radius, drum_width=liquid.drum_width, position=s.position,
+                radius=self.model.particle_radius, neighbour_partner=s.neighbour_partner,
+                neighbour_count=s.neighbour_count)
         if self.dry_contacts:
             n = self.model.particle_count
             self.velocity_after_contacts = wp.zeros(n, dtype=wp.vec3, device=self.device)
             self.angular_velocity_after_contacts = wp.zeros(n, dtype=wp.vec3, device=self.device)
 
-    def _init_body_retraction(self, cfg: Config, radius: np.ndarray):
-        """[liquid] body_retraction: the radius the liquid forcing sees (alpha, volume force, rigid
-        fit; the markers sit that much further in), and the shares of each sphere's mass and inertia
-        that forced ball carries (P3 adds the rest, kernels/coupling.py sphere_motion_after_fit).
-        Without retraction the forcing takes the model's radius and the shares are 1."""
-        retraction = cfg.liquid.body_retraction * self.grid.spacing
-        forced = radius - retraction
-        innermost = forced - cfg.liquid.sphere_marker_retraction * self.grid.spacing
-        if radius.size and innermost.min() < 0.5 * self.grid.spacing:
-            raise ConfigError(
-                f"[liquid] body_retraction = {cfg.liquid.body_retraction} (with marker_retraction = "
-                f"{cfg.liquid.sphere_marker_retraction}) cells leaves a forced radius of {innermost.min() / self.grid.spacing:.2f} "
-                f"cells; it must stay at least 0.5 cells (the spheres are {2.0 * radius.min() / self.grid.spacing:.1f} "
-                f"cells across)")
-        share = np.ones_like(radius) if retraction == 0.0 else (forced / radius) ** 3
-        self.forcing_radius = (self.model.particle_radius if retraction == 0.0 else
-                               wp.array(forced.astype(np.float32), dtype=float, device=self.device))
-        self.forced_mass_share = wp.array(share.astype(np.float32), dtype=float, device=self.device)
-        self.forced_inertia_share = wp.array((share * (forced / radius) ** 2).astype(np.float32), dtype=float,
-                                             device=self.device)
-        # the weight less buoyancy per step (the liquid's hydrostatic share): what P3 adds for the
-        # unforced shell, and what a touching sphere keeps with hydrodynamics_in_contact = false
-        self._set_buoyant_gravity_step()
-
     def _set_buoyant_gravity_step(self):
-        buoyancy = 1.0 - self.fluid_density / self.particle_density
-        self.buoyant_gravity_step = tuple(buoyancy * g * self.fluid_dt for g in self.cfg.scene.gravity)
+        self.buoyant_gravity_step = self.scene.buoyant_gravity_step(self.fluid_dt)
 
     # -- pieces -----------------------------------------------------------------------------------
 
@@ -277,7 +193,7 @@ class LiquidStepper(GraphStepper):
         that off at the wall, and the projection cannot remove the shear left (measured: 2.7 mm/s of
         spurious flow, tests/test_hard_cases.py)."""
         x, y, z = self.grid.cell_centres()
-        g = self.cfg.scene.gravity
+        g = self.solver.model.gravity
         p = self.fluid_density * (g[0] * x + g[1] * y + g[2] * z)
         return (p - p.mean()).astype(np.float32)
 
@@ -585,7 +501,7 @@ class LiquidStepper(GraphStepper):
     def midplane_origin(self) -> np.ndarray:
         """Position of plane entry [0, 0] [m] (the cell centre of column i = 0, row j = 0, at z = W/2)."""
         g = self.grid
-        return np.array([g.origin[0] + 0.5 * g.spacing, g.origin[1] + 0.5 * g.spacing, 0.5 * self.cfg.drum.width])
+        return np.array([g.origin[0] + 0.5 * g.spacing, g.origin[1] + 0.5 * g.spacing, 0.5 * self.scene.drum_width])
 
     def grid_momentum(self) -> np.ndarray:
         """Total momentum of the mixture on the grid, sum over faces of rho_face u h^3 [kg m/s] (host;

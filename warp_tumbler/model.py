@@ -65,10 +65,8 @@ def scene_lubrication(cfg: Config) -> Lubrication:
     in metres on the scene's liquid grid."""
     if not (cfg.is_liquid and cfg.lubrication.enabled):
         return Lubrication()
-    from warp_tumbler.coupling import fluid_grid_for  # the liquid grid's spacing rule lives there
-
     return Lubrication(viscosity=cfg.liquid.dynamic_viscosity,
-                       cutoff_gap=cfg.lubrication.cutoff_cells * fluid_grid_for(cfg).spacing,
+                       cutoff_gap=cfg.lubrication.cutoff_cells * cfg.liquid_grid_spacing,
                        min_gap_fraction=cfg.lubrication.min_gap_fraction)
 
 
@@ -91,8 +89,6 @@ class Model:
     particle_law: dem_kernels.ContactLaw
     wall_law: dem_kernels.ContactLaw
     drum: dem_kernels.DrumGeometry
-    drum_angular_velocity: float  # target speed [rad/s]
-    spin_up_time: float  # [s]
     gravity: tuple  # [m/s^2]
     contact_time: float  # shortest contact duration in the scene [s]
     dt: float  # DEM step [s], exactly representable in float32
@@ -183,8 +179,6 @@ def build_model(cfg: Config, *, device: str, dt: float) -> Model:
         particle_law=make_contact_law(restitution=c.restitution, friction=c.friction, **common),
         wall_law=make_contact_law(restitution=c.restitution_wall, friction=c.friction_wall, **common),
         drum=drum,
-        drum_angular_velocity=cfg.drum.angular_velocity,
-        spin_up_time=cfg.drum.spin_up_time,
         gravity=tuple(cfg.scene.gravity),
         contact_time=t_c,
         dt=float(np.float32(dt)),
@@ -231,8 +225,9 @@ class State:
 
 
 def make_state(model: Model, position: np.ndarray, velocity: np.ndarray | None = None,
-               angular_velocity: np.ndarray | None = None) -> State:
-    """A State at the given sphere centres [m] (velocities default to rest), with no contact history."""
+               angular_velocity: np.ndarray | None = None, *, control) -> State:
+    """A State at the given sphere centres [m] (velocities default to rest), with no contact history,
+    driven by `control` (scene.Control)."""
     n, k, device = model.particle_count, model.max_neighbours, model.device
     position = np.asarray(position, dtype=np.float64).reshape(n, 3)
     velocity = np.zeros((n, 3), np.float32) if velocity is None else np.asarray(velocity, np.float32).reshape(n, 3)
@@ -258,7 +253,8 @@ def make_state(model: Model, position: np.ndarray, velocity: np.ndarray | None =
         wall_spring=wp.zeros((dem_kernels.WALL_SLOTS, n), dtype=wp.vec3, device=device),
         position_at_build=vec3d(position),
         step_counter=wp.zeros(1, dtype=wp.int64, device=device),
-        drum_drive=wp.array([model.drum_angular_velocity, max(model.spin_up_time, 0.0)], dtype=float, device=device),
+        drum_drive=wp.array([control.drum_angular_velocity, max(control.spin_up_time, 0.0)], dtype=float,
+                            device=device),
         max_overlap=wp.zeros(n, dtype=float, device=device),
         rebuild_flag=wp.ones(1, dtype=wp.int32, device=device),
         status_flags=wp.zeros(dem_kernels.STATUS_FLAG_COUNT, dtype=wp.int32, device=device),

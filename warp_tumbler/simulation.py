@@ -29,7 +29,8 @@ import warp as wp
 from warp_tumbler.config import Config, ConfigError, config_to_dict
 from warp_tumbler.fill import lattice_fill
 from warp_tumbler.kernels import grid as gk
-from warp_tumbler.model import build_model, dem_step_limits, make_state
+from warp_tumbler.model import dem_step_limits, make_state
+from warp_tumbler.scene import build_scene
 from warp_tumbler.stepper import DEMStepper
 
 # a fluid step lowered by adapt_time_step is this share of the smallest limit: the CFL and
@@ -168,7 +169,8 @@ def plan_run(cfg: Config, duration: float | None = None) -> RunPlan:
     last = max(math.floor(duration / interval + 1e-9), first)
     checkpoint_every = max(1, round(cfg.output.checkpoint_interval / interval))
     if cfg.is_liquid:
-        from warp_tumbler.coupling import FLUID_STEPS_PER_BLOCK, fluid_grid_for, liquid_substeps, substep_multiple
+        from warp_tumbler.coupling import FLUID_STEPS_PER_BLOCK, liquid_substeps, substep_multiple
+        from warp_tumbler.scene import fluid_grid_for
 
         grid = fluid_grid_for(cfg)
         if grid.cell_count > MAX_GRID_CELLS:
@@ -329,7 +331,7 @@ class SlotReadout:
         self.event = wp.Event(self.device) if self.device.is_cuda else None
         self.pending: bool | None = None  # whether the enqueued read-out is a recorded slot's; None: none
         # live step control reads the smallest limit of each interval: its record starts anew here
-        self.reset_peak_rate = sim.control is not None
+        self.reset_peak_rate = sim.step_control is not None
 
     def enqueue(self, *, recorded: bool):
         """Issue this slot's read-out on the device's stream (launches and copies only)."""
@@ -387,7 +389,8 @@ class Simulation:
         self.device = device
         self._unconverged_seen = 0  # capped pressure solves already said (_check_pressure_solves)
         self.plan = plan_run(cfg, duration)
-        self.model = build_model(cfg, device=device, dt=self.plan.dt)
+        self.scene = build_scene(cfg, device=device, dt=self.plan.dt)
+        self.model = self.scene.model
         given = position is not None
         if given:
             position = check_initial_state(cfg, position, velocity)
@@ -396,11 +399,11 @@ class Simulation:
                                     drum_radius=cfg.drum.radius, drum_width=cfg.drum.width,
                                     lattice_spacing=cfg.fill.lattice_spacing, jitter=cfg.fill.jitter,
                                     seed=cfg.fill.seed, gravity=cfg.scene.gravity)
-        self.state = make_state(self.model, position, velocity)
+        self.state = make_state(self.model, position, velocity, control=self.scene.control)
         if cfg.is_liquid:
             from warp_tumbler.coupling import LiquidStepper
 
-            self.stepper = LiquidStepper(cfg, self.model, self.state, fluid_dt=self.plan.fluid_dt,
+            self.stepper = LiquidStepper(self.scene.liquid, self.model, self.state, fluid_dt=self.plan.fluid_dt,
                                          substeps_per_fluid_step=self.plan.substeps_per_fluid_step,
                                          use_graph=use_graph)
             # the fill settles with the DEM alone under buoyancy-reduced gravity: the liquid at rest
@@ -420,11 +423,11 @@ class Simulation:
         for stepper in dem_steppers:  # before any block is captured
             stepper.speed_limit = self.speed_limit
         self._dem_steppers = dem_steppers
-        self.control = None
+        self.step_control = None
         if self.plan.live:
             from warp_tumbler.step_control import LiveStepControl
 
-            self.control = LiveStepControl.for_plan(self.plan, safety=cfg.liquid.step_safety)
+            self.step_control = LiveStepControl.for_plan(self.plan, safety=cfg.liquid.step_safety)
         self._interval_starts = {}  # live: point parity -> the device copy a rejected interval is redone from
         self.fill_info: FillInfo | None = None
         self.substeps_done = 0
@@ -482,7 +485,8 @@ class Simulation:
                 progress.settling(elapsed, rms, f.settle_rms_speed, f.settle_time_max)
         self.state.step_counter.zero_()
         self.stepper.take_max_overlap()
-        self._set_drive(self.model.drum_angular_velocity, self.model.spin_up_time)
+        drive = self.scene.control
+        self._set_drive(drive.drum_angular_velocity, drive.spin_up_time)
         if self.cfg.is_liquid:
             self.stepper.reset_liquid()  # liquid at rest around the settled bed
         self.fill_info = FillInfo(settled=settled, settle_time=elapsed, rms_speed=rms, seed=f.seed)
@@ -630,7 +634,7 @@ class Simulation:
         t = self.readout_time(readout)
         snapshot = {
             "time": t,
-            "drum_angle": drum_angle(t, self.model.drum_angular_velocity, self.model.spin_up_time),
+            "drum_angle": drum_angle(t, self.scene.control.drum_angular_velocity, self.scene.control.spin_up_time),
             "position": readout["position"],
             "velocity": readout["velocity"],
             "angular_velocity": readout["angular_velocity"],
@@ -645,10 +649,10 @@ class Simulation:
                             pressure_residual=stats.relative_residual,
                             pressure_unconverged_solves=stats.unconverged_solves,
                             fluid_worst_step_ratio=StabilityReport.from_host(readout["stability_record"]).worst_ratio)
-        if self.control is not None:
+        if self.step_control is not None:
             point = int(readout["step_counter"][0]) // self.plan.substeps_per_snapshot
-            snapshot.update(fluid_time_step=self.control.fluid_time_step(point),
-                            fluid_step_rejections=self.control.rejections)
+            snapshot.update(fluid_time_step=self.step_control.fluid_time_step(point),
+                            fluid_step_rejections=self.step_control.rejections)
         return snapshot
 
     def checkpoint_arrays(self) -> dict:
@@ -661,8 +665,8 @@ class Simulation:
         arrays["dem/max_overlap"] = self.state.max_overlap
         if self.cfg.is_liquid:
             arrays.update({f"liquid/{name}": array for name, array in self.stepper.checkpoint_arrays().items()})
-        if self.control is not None:
-            arrays["step_control/record"] = self.control.record
+        if self.step_control is not None:
+            arrays["step_control/record"] = self.step_control.record
         return arrays
 
     def checkpoint_fields(self) -> dict:
@@ -702,8 +706,8 @@ class Simulation:
             if self.cfg.is_liquid:
                 self.stepper.fluid.has_tendency.zero_()
         self._slot_done = True
-        if self.control is not None:
-            self.control.load(self.control.record.numpy())
+        if self.step_control is not None:
+            self.step_control.load(self.step_control.record.numpy())
         if self.cfg.is_liquid:  # the solves the earlier run already counted (and said)
             self._unconverged_seen = self.stepper.pressure_stats().unconverged_solves
         self.wall_time_offset = float(progress["wall_time"])
@@ -723,7 +727,7 @@ class Simulation:
             fields["pressure_residual"] = ((), "f4")
             fields["fluid_worst_step_ratio"] = ((), "f4")
             fields["pressure_unconverged_solves"] = ((), "i4")
-        if self.control is not None:
+        if self.step_control is not None:
             fields["fluid_time_step"] = ((), "f8")
             fields["fluid_step_rejections"] = ((), "i4")
         return fields
@@ -806,11 +810,11 @@ class Simulation:
         try:
             self.check_flags(during=f"running (t = {self.readout_time(readout):.4g} s)", readout=readout)
         except SimulationError as e:
-            if self.control is None or e.fluid_time_step is None:  # not a step above a limit
+            if self.step_control is None or e.fluid_time_step is None:  # not a step above a limit
                 raise
             raise _IntervalRejected(e, self._peak_rate(readout)) from None
-        if self.control is not None:
-            self.control.accept(point, self._peak_rate(readout))
+        if self.step_control is not None:
+            self.step_control.accept(point, self._peak_rate(readout))
         snapshot = None
         if recorded:
             snapshot = self.snapshot_from(readout)
@@ -834,11 +838,11 @@ class Simulation:
     def _advance_interval(self, point: int):
         """Launch the snapshot interval from `point`: the plan's blocks, or (live) the controller's
         fluid step, the interval's start kept on the device first."""
-        if self.control is None:
+        if self.step_control is None:
             self.stepper.advance(self.plan.blocks_per_snapshot)
             return
         self._keep_interval_start(point)
-        self.stepper.advance_blocks(self.control.blocks_for(point))
+        self.stepper.advance_blocks(self.step_control.blocks_for(point))
 
     def _state_arrays(self) -> dict:
         """name -> device array of what a step reads (the checkpoint's, less the controller's record)."""
@@ -858,7 +862,7 @@ class Simulation:
     def _redo_interval(self, point: int, rejected: _IntervalRejected):
         """The interval to `point` tripped a limit: put its start back and go on from there at the
         controller's shorter step; SimulationError when one rung was already too long."""
-        if self.control.reject(point, rejected.peak_rate) is None:
+        if self.step_control.reject(point, rejected.peak_rate) is None:
             raise rejected.error
         kept = self._interval_starts.get((point - 1) % 2)
         if kept is None or kept["point"] != point - 1:

@@ -26,6 +26,7 @@ import warp as wp
 from warp_tumbler.config import Config, config_from_dict, config_to_dict, load_config
 from warp_tumbler.drag import terminal_speed_in_tube
 from warp_tumbler.model import build_model, dem_step_limits, make_state
+from warp_tumbler.scene import Control
 from warp_tumbler.simulation import Simulation
 from warp_tumbler.stepper import DEMStepper
 
@@ -115,7 +116,7 @@ def collision_restitution(cfg: Config, steps_per_contact_time: float, device: st
     r, speed = pair.particles.radius, 0.2
     model = build_model(pair, device=device, dt=dt)
     state = make_state(model, np.array([[-1.001 * r, 0.0, 0.25], [1.001 * r, 0.0, 0.25]]),
-                       np.array([[speed, 0.0, 0.0], [-speed, 0.0, 0.0]]))
+                       np.array([[speed, 0.0, 0.0], [-speed, 0.0, 0.0]]), control=Control.from_config(pair))
     stepper = DEMStepper(model, state, substeps=2)
     blocks = math.ceil((2.0 * t_c + 0.004 * r / speed) / stepper.block_time)
     stepper.advance(blocks)
