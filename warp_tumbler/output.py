@@ -1,4 +1,10 @@
-"""The run file (HDF5, layout in docs/FORMAT.md), written so that a finished snapshot is never lost.
+"""The run file (HDF5, layout in docs/FORMAT.md): the one module that knows its layout.
+
+`RunWriter` writes it, `RunFile` reads it (the analysis, the XDMF, the viewer, the report and
+`--resume` all read through it), `open_run` is the one open that tolerates a writer that is still
+running or was killed, and `RunFile.resume_point` says whether a run can be continued.
+
+The file is written so that a finished snapshot is never lost.
 
 The file is created under a hidden name beside its own and renamed to it at once, so that
 `--overwrite` replaces an old file whole instead of writing into it (and is refused while another
@@ -25,6 +31,7 @@ import socket
 import struct
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
@@ -40,6 +47,29 @@ CHECKPOINT_GROUPS = ("checkpoint_spare", "checkpoint")
 # what a checkpoint says about the run beside the state arrays: name -> dtype
 CHECKPOINT_PROGRESS = {"time": "f8", "snapshot_index": "i8", "snapshot_count": "i8", "substeps": "i8",
                        "wall_time": "f8", "fill_seed": "i8"}
+LIQUID_MIDPLANE = "snapshots/liquid_velocity_midplane"
+
+
+def snapshot_fields(particle_count: int, *, liquid_midplane: tuple | None = None, live_step: bool = False) -> dict:
+    """name -> (per-snapshot shape, dtype[, attrs]) of the growing /snapshots datasets.
+
+    liquid_midplane: (ny, nx, origin (3,) [m], spacing [m]) of a liquid scene's mid-plane, None
+    when dry; live_step: [liquid] step_control = "live" (the step and its rejections are kept)."""
+    n = particle_count
+    fields = {"time": ((), "f8"), "drum_angle": ((), "f8"), "wall_time": ((), "f8"),
+              "position": ((n, 3), "f4"), "velocity": ((n, 3), "f4"), "angular_velocity": ((n, 3), "f4"),
+              "contact_count": ((), "i4"), "max_overlap": ((), "f4")}
+    if liquid_midplane is not None:
+        ny, nx, origin, spacing = liquid_midplane
+        fields["liquid_velocity_midplane"] = ((ny, nx, 3), "f4", {"origin": origin, "spacing": float(spacing)})
+        fields["pressure_iterations"] = ((), "i4")
+        fields["pressure_residual"] = ((), "f4")
+        fields["fluid_worst_step_ratio"] = ((), "f4")
+        fields["pressure_unconverged_solves"] = ((), "i4")
+    if live_step:
+        fields["fluid_time_step"] = ((), "f8")
+        fields["fluid_step_rejections"] = ((), "i4")
+    return fields
 
 
 def provenance(device_name: str) -> dict:
@@ -341,6 +371,184 @@ def checkpoint_layout(f: h5py.File) -> dict:
     return layout
 
 
+def recorded_scene(resolved: dict) -> dict:
+    """A run file's resolved scene as this version reads it: a liquid scene recorded before [liquid]
+    coupling existed ran the seed's coupling, so it resumes with that (its checkpoint holds no
+    direct-forcing state)."""
+    if "liquid" in resolved and "coupling" not in resolved["liquid"]:
+        resolved = {**resolved, "liquid": {**resolved["liquid"], "coupling": "seed"}}
+    return resolved
+
+
+@dataclass(frozen=True, kw_only=True)
+class ResumePoint:
+    """What `simulate --resume` continues from: a run file that passed RunFile.resume_point."""
+
+    path: Path
+    attrs: dict
+    """The root attributes."""
+    scene: dict
+    """/scene attributes."""
+    resolved: dict
+    """The resolved scene (recorded_scene of /scene resolved_json)."""
+    values: dict
+    """name -> array of the newest complete checkpoint copy."""
+    progress: dict
+    """Its progress record (CHECKPOINT_PROGRESS)."""
+    layout: dict
+    """name -> (shape, dtype) of the /checkpoint arrays."""
+    fill: dict
+    """/fill attributes."""
+
+    def check_layout(self, expected: dict) -> None:
+        """RunFileError unless the checkpoint's arrays are the scene's (name -> (shape, dtype))."""
+        want = {name: (tuple(shape), np.dtype(dtype)) for name, (shape, dtype) in expected.items()}
+        stored = {name: (tuple(shape), np.dtype(dtype)) for name, (shape, dtype) in self.layout.items()}
+        if want != stored:
+            name = sorted(set(want) ^ set(stored)) or sorted(n for n in want if want[n] != stored[n])
+            raise RunFileError(f"{self.path}: its checkpoint does not fit this scene's state (first difference: "
+                               f"{name[0]})")
+
+
+class RunFile:
+    """A run file open for reading (docs/FORMAT.md); every reader goes through it. Opened by
+    `open_run` (also while its writer runs or after it was killed); each read raises RunFileError
+    ('not a warp-tumbler run file', 'damaged') instead of what h5py raises. Only the finished
+    snapshots are read: the length of /snapshots/time."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.file = open_run(self.path)
+
+    def close(self):
+        self.file.close()
+
+    def __enter__(self) -> RunFile:
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def reading(self):
+        """Around reads of `file` itself (`output.reading`)."""
+        return reading(self.path)
+
+    def __contains__(self, name: str) -> bool:
+        with self.reading():
+            return name in self.file
+
+    @property
+    def attrs(self) -> dict:
+        """The root attributes (format, provenance, status)."""
+        with self.reading():
+            return dict(self.file.attrs)
+
+    @property
+    def scene(self) -> dict:
+        """/scene attributes."""
+        with self.reading():
+            return dict(self.file["scene"].attrs)
+
+    def resolved_scene(self) -> dict:
+        """/scene resolved_json as a dict ({} when the file lacks it)."""
+        scene = self.scene
+        return json.loads(scene["resolved_json"]) if "resolved_json" in scene else {}
+
+    def particles(self) -> dict:
+        """radius [m], mass [kg], inertia [kg m²] (N,) float64 of /particles (those present)."""
+        with self.reading():
+            g = self.file["particles"]
+            return {name: np.asarray(g[name][...], dtype=np.float64) for name in ("radius", "mass", "inertia")
+                    if name in g}
+
+    @property
+    def snapshot_count(self) -> int:
+        """Finished snapshots: the length of /snapshots/time."""
+        with self.reading():
+            return self.file["snapshots/time"].shape[0]
+
+    def snapshots(self, *names: str) -> dict:
+        """name -> the finished rows of /snapshots/<name>, as stored."""
+        count = self.snapshot_count
+        with self.reading():
+            return {name: self.file["snapshots"][name][:count] for name in names}
+
+    def snapshot(self, k: int, names=None) -> dict:
+        """Snapshot k: time (float) and the per-snapshot arrays of `names` that the file holds (all
+        when None)."""
+        with self.reading():
+            g = self.file["snapshots"]
+            row = {"time": float(g["time"][k])}
+            for name in (names if names is not None else [n for n in g if n != "time"]):
+                if name in g:
+                    row[name] = g[name][k]
+            return row
+
+    def dataset(self, name: str) -> h5py.Dataset:
+        """A dataset of the file by path, unread (for readers that take one row at a time, or cite it)."""
+        with self.reading():
+            return self.file[name]
+
+    def midplane_geometry(self) -> tuple[np.ndarray, float]:
+        """(origin (3,) [m], spacing [m]) of /snapshots/liquid_velocity_midplane; RunFileError if the
+        slice cannot be placed."""
+        velocity = self.dataset(LIQUID_MIDPLANE)
+        where = f"{self.path}:/{LIQUID_MIDPLANE}"
+        if velocity.ndim != 4 or velocity.shape[3] != 3:
+            raise RunFileError(f"{where} has shape {velocity.shape}: want (T, ny, nx, 3)")
+        missing = [name for name in ("origin", "spacing") if name not in velocity.attrs]
+        if missing:
+            raise RunFileError(f"{where} lacks the attribute(s) {', '.join(missing)} that place the slice (origin: "
+                               "(3,) [m], position of entry [0, 0]; spacing: [m]; see docs/VIEWER.md)")
+        origin = np.asarray(velocity.attrs["origin"], dtype=np.float64).ravel()
+        spacing = np.asarray(velocity.attrs["spacing"], dtype=np.float64).ravel()
+        if origin.shape != (3,) or spacing.shape != (1,) or not spacing[0] > 0.0:
+            raise RunFileError(f"{where}: attribute origin {origin} must have 3 entries and spacing {spacing} be one "
+                               "number > 0")
+        return origin, float(spacing[0])
+
+    def checkpoint(self) -> tuple[str, dict, dict] | None:
+        """read_checkpoint of the file: the newest complete copy, or None."""
+        with self.reading():
+            return read_checkpoint(self.file) if "checkpoint" in self.file else None
+
+    @classmethod
+    def resume_point(cls, path: str | Path) -> ResumePoint:
+        """The run's scene and newest complete checkpoint, or RunFileError saying why it cannot be
+        continued: not a run file, another format or warp-tumbler version, no complete checkpoint,
+        complete, or still written by another live process."""
+        from warp_tumbler import __version__
+
+        path = Path(path)
+        with cls(path) as run, run.reading():
+            attrs = dict(run.file.attrs)
+            if attrs.get("format") != FORMAT_NAME:
+                raise RunFileError(f"{path}: not a warp-tumbler run file")
+            if attrs.get("format_version") != FORMAT_VERSION:
+                raise RunFileError(f"{path}: written in run-file format {attrs.get('format_version')}, this "
+                                   f"warp-tumbler resumes format {FORMAT_VERSION} only")
+            if attrs.get("package_version") != __version__:
+                raise RunFileError(f"{path}: written by warp-tumbler {attrs.get('package_version')}, this is "
+                                   f"{__version__}: a checkpoint is resumed by the version that wrote it")
+            scene = dict(run.file["scene"].attrs)
+            resolved = recorded_scene(json.loads(scene["resolved_json"]))
+            checkpoint = read_checkpoint(run.file) if "checkpoint" in run.file else None
+            if checkpoint is None:
+                raise RunFileError(f"{path}: the file holds no complete checkpoint (the first is written after "
+                                   "[output] checkpoint_interval of simulated time); run the scene again")
+            layout = checkpoint_layout(run.file)
+            fill = dict(run.file["fill"].attrs)
+        status = str(attrs.get("status", ""))
+        who = live_writer(path) if status == "running" else None
+        if who is not None:
+            raise RunFileError(f"{path}: {who} is still writing it; stop it first")
+        if status == "complete":
+            raise RunFileError(f"{path}: the run is complete; nothing to resume")
+        _, values, progress = checkpoint
+        return ResumePoint(path=path, attrs=attrs, scene=scene, resolved=resolved, values=values, progress=progress,
+                           layout=layout, fill=fill)
+
+
 class RunWriter:
     """Writes one run file. Use: create → write_attrs/write_dataset → start_checkpoint →
     start_snapshots → write_snapshot/write_checkpoint … → close; or `reopen` a file to continue it.
@@ -422,6 +630,25 @@ class RunWriter:
 
     def write_dataset(self, name: str, data):
         self.file.create_dataset(name, data=data)
+
+    def write_scene(self, numbers: dict, *, toml: str, resolved: dict, source: str, device_name: str):
+        """The root's provenance and /scene: the plan's and the scene's numbers (Simulation.static_metadata),
+        the scene file as given, the resolved scene and where the scene file was."""
+        self.write_attrs("/", provenance(device_name))
+        self.write_attrs("scene", {**numbers, "toml": toml, "resolved_json": resolved_json(resolved),
+                                   "source": source})
+
+    def write_particles(self, *, radius, mass, inertia, count: int, density: float):
+        """/particles: per-sphere radius [m], mass [kg], inertia [kg m²] (N,) float64."""
+        self.write_dataset("particles/radius", np.asarray(radius).astype("f8"))
+        self.write_dataset("particles/mass", mass)
+        self.write_dataset("particles/inertia", inertia)
+        self.write_attrs("particles", {"count": count, "density": density})
+
+    def write_fill(self, *, settled: bool, settle_time: float, rms_speed: float, seed: int):
+        """/fill: how the settling ended."""
+        self.write_attrs("fill", {"settled": settled, "settle_time": settle_time, "rms_speed": rms_speed,
+                                  "seed": seed})
 
     def start_snapshots(self, snapshot_fields: dict):
         """Create the growing datasets and enter SWMR mode (no new objects after this)."""

@@ -16,7 +16,7 @@ import numpy as np
 
 from warp_tumbler.analysis.core import SEED_TABLE_1, RunAnalysis, seed_row
 from warp_tumbler.analysis.runfile import RunData
-from warp_tumbler.output import open_run, reading
+from warp_tumbler.output import LIQUID_MIDPLANE, RunFile
 
 MEDIA = ("air", "oil")
 INSTALL_HINT = "the report needs matplotlib: pip install -e '.[plot]' (or pip install matplotlib)"
@@ -138,12 +138,12 @@ class MidplaneFlow:
 def midplane_flow(run: RunData, analysis: RunAnalysis) -> MidplaneFlow | None:
     """The mid-plane liquid velocity of a liquid run over its analysed snapshots, time-averaged and
     at the fastest avalanche; None for a run without it (dry)."""
-    with open_run(run.path) as f, reading(run.path):
-        snapshots = f["snapshots"]
-        if "liquid_velocity_midplane" not in snapshots:
+    with RunFile(run.path) as source, source.reading():
+        if LIQUID_MIDPLANE not in source:
             return None
-        plane = snapshots["liquid_velocity_midplane"]
-        times = snapshots["time"][:]
+        plane = source.dataset(LIQUID_MIDPLANE)
+        origin, spacing = source.midplane_geometry()
+        times = source.snapshots("time")["time"]
         index = np.array([int(np.argmin(np.abs(times - t))) for t in analysis.time], dtype=int)
         mean = np.zeros(plane.shape[1:], dtype=np.float64)
         for k in index:  # one snapshot at a time: an oil drum's 300 planes are ~80 MB
@@ -155,8 +155,7 @@ def midplane_flow(run: RunData, analysis: RunAnalysis) -> MidplaneFlow | None:
             fastest = int(peaks[int(np.nanargmax(analysis.surface_speed.series[peaks]))])
             avalanche, avalanche_time = plane[index[fastest]].astype(np.float64), float(analysis.time[fastest])
         return MidplaneFlow(mean=mean, avalanche=avalanche, avalanche_time=avalanche_time,
-                            origin=np.asarray(plane.attrs["origin"], dtype=np.float64),
-                            spacing=float(plane.attrs["spacing"]), snapshots=int(index.size))
+                            origin=origin, spacing=spacing, snapshots=int(index.size))
 
 
 def plot_midplane_flow(plt, path: Path, run: RunData, flow: MidplaneFlow) -> None:

@@ -223,7 +223,6 @@ def record(sim, writer, logger, rerun_target, *, out: Path, quiet: bool, device:
     the snapshot dict alone)."""
     import warp as wp
 
-    from warp_tumbler.output import provenance, resolved_json
     from warp_tumbler.progress import Progress
     from warp_tumbler.simulation import SimulationError
 
@@ -249,22 +248,19 @@ def record(sim, writer, logger, rerun_target, *, out: Path, quiet: bool, device:
                   file=sys.stderr)
         if not resumed:
             meta = sim.static_metadata()
-            writer.write_attrs("/", provenance(f"{device} ({wp.get_device(device).name})"))
-            writer.write_attrs("scene", {**meta["scene"], "toml": cfg.toml_text,
-                                         "resolved_json": resolved_json(meta["resolved"]),
-                                         "source": cfg.source})
-            writer.write_dataset("particles/radius", sim.model.particle_radius.numpy().astype("f8"))
-            writer.write_dataset("particles/mass", sim.model.particle_mass_host)
-            writer.write_dataset("particles/inertia", sim.model.particle_inertia_host)
-            writer.write_attrs("particles", {"count": cfg.particles.count, "density": cfg.particles.density})
+            writer.write_scene(meta["scene"], toml=cfg.toml_text, resolved=meta["resolved"], source=cfg.source,
+                               device_name=f"{device} ({wp.get_device(device).name})")
+            writer.write_particles(radius=sim.model.particle_radius.numpy(), mass=sim.model.particle_mass_host,
+                                   inertia=sim.model.particle_inertia_host, count=cfg.particles.count,
+                                   density=cfg.particles.density)
             fill = sim.settle(progress)
             if progress.enabled and progress.tty:
                 print(file=sys.stderr)
             if not fill.settled and cfg.fill.settle:
                 warn(f"the bed did not settle within [fill] settle_time_max = {cfg.fill.settle_time_max} s "
                      f"(rms speed {fill.rms_speed:.2e} m/s); running anyway")
-            writer.write_attrs("fill", {"settled": fill.settled, "settle_time": fill.settle_time,
-                                        "rms_speed": fill.rms_speed, "seed": fill.seed})
+            writer.write_fill(settled=fill.settled, settle_time=fill.settle_time, rms_speed=fill.rms_speed,
+                              seed=fill.seed)
             writer.start_checkpoint(sim.checkpoint_fields())
             writer.start_snapshots(sim.snapshot_fields())
         on_snapshot = writer.write_snapshot
@@ -324,25 +320,14 @@ def record(sim, writer, logger, rerun_target, *, out: Path, quiet: bool, device:
     return 0
 
 
-def recorded_scene(resolved: dict) -> dict:
-    """A run file's resolved scene as this version reads it: a liquid scene recorded before [liquid]
-    coupling existed ran the seed's coupling, so it resumes with that (its checkpoint holds no
-    direct-forcing state)."""
-    if "liquid" in resolved and "coupling" not in resolved["liquid"]:
-        resolved = {**resolved, "liquid": {**resolved["liquid"], "coupling": "seed"}}
-    return resolved
-
-
 def resume(args: argparse.Namespace, rerun_target, log_every) -> int:
     """simulate --resume RUN.h5: the run's scene from the file, the state from its newest complete
     checkpoint, snapshots after it dropped and computed again, then on to the end in the same file."""
     import numpy as np
 
-    from warp_tumbler import __version__
     from warp_tumbler.config import config_from_dict, config_to_dict, load_config
     from warp_tumbler.errors import UserError
-    from warp_tumbler.output import (FORMAT_NAME, FORMAT_VERSION, RunFileError, RunWriter, checkpoint_layout,
-                                     clear_write_flags, damaged, live_writer, open_run, read_checkpoint, reading)
+    from warp_tumbler.output import RunFile, RunFileError, RunWriter, clear_write_flags, damaged
     from warp_tumbler.simulation import FillInfo
 
     path = args.resume
@@ -354,34 +339,11 @@ def resume(args: argparse.Namespace, rerun_target, log_every) -> int:
     if not path.exists():
         raise UserError(f"{label}: no such file")
     try:
-        with open_run(path) as f, reading(path):
-            attrs = dict(f.attrs)
-            if attrs.get("format") != FORMAT_NAME:
-                raise UserError(f"{label}: not a warp-tumbler run file")
-            if attrs.get("format_version") != FORMAT_VERSION:
-                raise UserError(f"{label}: written in run-file format {attrs.get('format_version')}, this warp-tumbler "
-                                f"resumes format {FORMAT_VERSION} only")
-            if attrs.get("package_version") != __version__:
-                raise UserError(f"{label}: written by warp-tumbler {attrs.get('package_version')}, this is "
-                                f"{__version__}: a checkpoint is resumed by the version that wrote it")
-            scene = dict(f["scene"].attrs)
-            resolved = recorded_scene(json.loads(scene["resolved_json"]))
-            checkpoint = read_checkpoint(f) if "checkpoint" in f else None
-            if checkpoint is None:
-                raise UserError(f"{label}: the file holds no complete checkpoint (the first is written after "
-                                "[output] checkpoint_interval of simulated time); run the scene again")
-            layout = checkpoint_layout(f)
-            fill = dict(f["fill"].attrs)
+        point = RunFile.resume_point(path)
     except RunFileError as e:
         raise UserError(f"--resume {e}") from None
-    status = str(attrs.get("status", ""))
-    who = live_writer(path) if status == "running" else None
-    if who is not None:
-        raise UserError(f"{label}: {who} is still writing it; stop it first")
-    if status == "complete":
-        raise UserError(f"{label}: the run is complete; nothing to resume")
-    _, values, progress = checkpoint
-    cfg = config_from_dict(resolved, source=str(scene.get("source", path)),
+    attrs, scene, progress, fill = point.attrs, point.scene, point.progress, point.fill
+    cfg = config_from_dict(point.resolved, source=str(scene.get("source", path)),
                            toml_text=str(scene.get("toml", "")))
     if args.config is not None:
         given = config_to_dict(load_config(args.config))
@@ -404,14 +366,13 @@ def resume(args: argparse.Namespace, rerun_target, log_every) -> int:
     # a deterministic run stays so when resumed (the same kernels, so the same bits on the same device)
     apply_determinism(args.deterministic or attrs.get("deterministic") == "run_to_run")
     sim = build_simulation(cfg, device=device, use_graph=not args.no_graph)
-    expected = {name: (tuple(shape), np.dtype(dtype)) for name, (shape, dtype) in sim.checkpoint_fields().items()}
-    stored = {name: (tuple(shape), np.dtype(dtype)) for name, (shape, dtype) in layout.items()}
-    if expected != stored:
-        name = sorted(set(expected) ^ set(stored)) or sorted(n for n in expected if expected[n] != stored[n])
-        raise UserError(f"{label}: its checkpoint does not fit this scene's state (first difference: {name[0]})")
-    sim.restore(values, progress, FillInfo(settled=bool(fill["settled"]), settle_time=float(fill["settle_time"]),
-                                           rms_speed=float(fill["rms_speed"]), seed=int(fill["seed"])),
-                retimed=retimed)
+    try:
+        point.check_layout(sim.checkpoint_fields())
+    except RunFileError as e:
+        raise UserError(f"--resume {e}") from None
+    fill_info = FillInfo(settled=bool(fill["settled"]), settle_time=float(fill["settle_time"]),
+                         rms_speed=float(fill["rms_speed"]), seed=int(fill["seed"]))
+    sim.restore(point.values, progress, fill_info, retimed=retimed)
     scene_attrs = (retimed_scene_attrs(sim, changes, checkpoint_step, float(progress["time"]))
                    if changed or retimed else None)
     logger = open_logger(sim, rerun_target, log_every)

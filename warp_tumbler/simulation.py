@@ -710,23 +710,14 @@ class Simulation:
         self.fill_info = fill_info
 
     def snapshot_fields(self) -> dict:
-        """name -> (per-snapshot shape, dtype[, attrs]) of the growing datasets (docs/FORMAT.md)."""
-        n = self.model.particle_count
-        fields = {"time": ((), "f8"), "drum_angle": ((), "f8"), "wall_time": ((), "f8"),
-                  "position": ((n, 3), "f4"), "velocity": ((n, 3), "f4"), "angular_velocity": ((n, 3), "f4"),
-                  "contact_count": ((), "i4"), "max_overlap": ((), "f4")}
+        """name -> (per-snapshot shape, dtype[, attrs]) of the growing datasets (output.snapshot_fields)."""
+        from warp_tumbler.output import snapshot_fields
+
+        midplane = None
         if self.cfg.is_liquid:
             nx, ny, _ = self.stepper.grid.shape
-            fields["liquid_velocity_midplane"] = ((ny, nx, 3), "f4", {
-                "origin": self.stepper.midplane_origin(), "spacing": float(self.stepper.grid.spacing)})
-            fields["pressure_iterations"] = ((), "i4")
-            fields["pressure_residual"] = ((), "f4")
-            fields["fluid_worst_step_ratio"] = ((), "f4")
-            fields["pressure_unconverged_solves"] = ((), "i4")
-        if self.control is not None:
-            fields["fluid_time_step"] = ((), "f8")
-            fields["fluid_step_rejections"] = ((), "i4")
-        return fields
+            midplane = (ny, nx, self.stepper.midplane_origin(), self.stepper.grid.spacing)
+        return snapshot_fields(self.model.particle_count, liquid_midplane=midplane, live_step=self.control is not None)
 
     def is_checkpoint_slot(self, k: int) -> bool:
         return k == self.plan.last_snapshot or (k > 0 and k % self.plan.checkpoint_every == 0)

@@ -33,7 +33,7 @@ def add_cli(sub):
 
 def run_view(args: argparse.Namespace) -> int:
     from warp_tumbler.errors import UserError
-    from warp_tumbler.output import open_run, reading
+    from warp_tumbler.output import RunFile
     from warp_tumbler.viz.target import RerunTarget, check_recording_path, log_every_from, parse_rerun_target
     from warp_tumbler.xdmf import write_xdmf
 
@@ -52,14 +52,12 @@ def run_view(args: argparse.Namespace) -> int:
     check_recording_path(target, overwrite=args.overwrite)
     from warp_tumbler.viz.rerun_logger import RunLogger  # a UserError here if rerun-sdk is missing
 
-    with open_run(args.run) as f:  # RunFileError: missing, not a run file, damaged
-        scene, count = read_scene(f, args.run)
+    with RunFile(args.run) as run:  # RunFileError: missing, not a run file, damaged
+        scene, count = read_scene(run)
         logger = RunLogger.open(target, scene, log_every=every)
         try:
             for k in range(0, count, every):
-                with reading(args.run):
-                    snapshot = read_snapshot(f, k)
-                logger.log_snapshot(snapshot)
+                logger.log_snapshot(run.snapshot(k, SNAPSHOT_KEYS))
         finally:
             logger.close()
     print(f"warp-tumbler view: {logger.logged_count} of {count} snapshots of {args.run} -> {target.describe()}",
@@ -67,39 +65,27 @@ def run_view(args: argparse.Namespace) -> int:
     return 0
 
 
-def read_scene(f, path: Path):
-    """The LoggedScene of an open run file, and its number of finished snapshots."""
+def read_scene(run):
+    """The LoggedScene of an open RunFile, and its number of finished snapshots."""
     from warp_tumbler.errors import UserError
-    from warp_tumbler.output import reading
+    from warp_tumbler.output import LIQUID_MIDPLANE
     from warp_tumbler.viz.rerun_logger import LoggedScene, SliceGrid
-    from warp_tumbler.xdmf import LIQUID_MIDPLANE, slice_geometry
 
-    with reading(path):  # RunFileError (a UserError): not a run file, or damaged
-        scene = f["scene"].attrs
-        count = f["snapshots/time"].shape[0]
+    with run.reading():  # RunFileError (a UserError): not a run file, or damaged
+        scene = run.scene
+        count = run.snapshot_count
         liquid = None
-        if LIQUID_MIDPLANE in f:
-            origin, spacing = slice_geometry(f[LIQUID_MIDPLANE], str(path))
+        if LIQUID_MIDPLANE in run:
+            origin, spacing = run.midplane_geometry()
             liquid = SliceGrid(origin=tuple(origin), spacing=spacing)
+        particles = run.particles()
         logged = LoggedScene(
-            name=str(scene.get("name", path.stem)),
-            particle_radius=np.asarray(f["particles/radius"][...], dtype=np.float64),
-            particle_mass=np.asarray(f["particles/mass"][...], dtype=np.float64),
-            particle_inertia=np.asarray(f["particles/inertia"][...], dtype=np.float64),
+            name=str(scene.get("name", run.path.stem)),
+            particle_radius=particles["radius"], particle_mass=particles["mass"], particle_inertia=particles["inertia"],
             drum_radius=float(scene["drum_radius"]), drum_width=float(scene["drum_width"]),
             angular_velocity=float(scene["angular_velocity"]),
             gravity=tuple(np.asarray(scene.get("gravity", (0.0, -9.81, 0.0)), dtype=np.float64)),
             dem_dt=float(scene["dem_dt"]), liquid_slice=liquid)
     if count == 0:
-        raise UserError(f"{path}: holds no finished snapshot")
+        raise UserError(f"{run.path}: holds no finished snapshot")
     return logged, count
-
-
-def read_snapshot(f, k: int) -> dict:
-    """Snapshot k of an open run file as the dict Simulation.run hands to on_snapshot."""
-    snapshots = f["snapshots"]
-    snapshot = {"time": float(snapshots["time"][k])}
-    for key in SNAPSHOT_KEYS:
-        if key in snapshots:
-            snapshot[key] = snapshots[key][k]
-    return snapshot

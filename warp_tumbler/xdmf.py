@@ -1,7 +1,7 @@
 """An XDMF file beside a run file, so ParaView (and VisIt) open the HDF5 run without conversion.
 
 XDMF is a small XML file that points into the HDF5 file; nothing is copied. ``write_xdmf`` reads the
-run's layout (docs/FORMAT.md) and describes every finished snapshot (the length of
+run through output.RunFile (layout in docs/FORMAT.md) and describes every finished snapshot (the length of
 /snapshots/time):
 
 - ``spheres``: a temporal collection, one point cloud per snapshot (Polyvertex topology), with the
@@ -25,10 +25,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from warp_tumbler.output import RunFileError, open_run, reading
+from warp_tumbler.output import LIQUID_MIDPLANE, RunFile, RunFileError
 
 XDMF_SUFFIX = ".xdmf"
-LIQUID_MIDPLANE = "snapshots/liquid_velocity_midplane"
 PARTICLE_ATTRIBUTES = (("velocity", "Vector"), ("angular_velocity", "Vector"))
 
 
@@ -50,14 +49,13 @@ def write_xdmf(run_path: str | Path, xdmf_path: str | Path | None = None) -> Pat
     run_path = Path(run_path)
     xdmf_path = xdmf_path_for(run_path) if xdmf_path is None else Path(xdmf_path)
     reference = os.path.relpath(run_path.resolve(), xdmf_path.resolve().parent)
-    with open_run_file(run_path) as f:
-        try:
-            with reading(run_path):
-                root = build_xdmf(f, reference)
-        except XdmfError:
-            raise
-        except RunFileError as e:
-            raise XdmfError(str(e)) from None
+    try:
+        with RunFile(run_path) as run:
+            root = build_xdmf(run, reference)
+    except XdmfError:
+        raise
+    except RunFileError as e:
+        raise XdmfError(str(e)) from None
     ET.indent(root, space=" ")
     text = '<?xml version="1.0" ?>\n<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n' + ET.tostring(root, encoding="unicode") + "\n"
     partial = xdmf_path.with_name(xdmf_path.name + ".partial")
@@ -66,28 +64,19 @@ def write_xdmf(run_path: str | Path, xdmf_path: str | Path | None = None) -> Pat
     return xdmf_path
 
 
-def open_run_file(path: str | Path) -> h5py.File:
-    """A run file opened read-only, also while its simulator is still writing it (output.open_run);
-    XdmfError if it cannot be."""
-    try:
-        return open_run(path)
-    except RunFileError as e:
-        raise XdmfError(str(e)) from None
-
-
-def build_xdmf(f: h5py.File, reference: str) -> ET.Element:
-    """The XDMF tree of an open run file; `reference` is the run file's name as the XDMF should cite it.
-    Read inside output.reading: what h5py raises for a missing object or a damaged file passes through."""
-    count = f["snapshots/time"].shape[0]
-    times = f["snapshots/time"][:count]
-    radius = f["particles/radius"]
-    position = f["snapshots/position"]
+def build_xdmf(run: RunFile, reference: str) -> ET.Element:
+    """The XDMF tree of an open run file; `reference` is the run file's name as the XDMF should cite it."""
+    count = run.snapshot_count
+    times = run.snapshots("time")["time"]
+    radius = run.dataset("particles/radius")
+    position = run.dataset("snapshots/position")
     root = ET.Element("Xdmf", Version="2.0")
     domain = ET.SubElement(root, "Domain")
     ET.SubElement(domain, "Information", Name="source",
-                  Value=f"warp-tumbler run file {reference} ({f.attrs.get('status', 'unknown')}, {count} snapshots)")
+                  Value=f"warp-tumbler run file {reference} ({run.attrs.get('status', 'unknown')}, {count} snapshots)")
     spheres = ET.SubElement(domain, "Grid", Name="spheres", GridType="Collection", CollectionType="Temporal")
-    attributes = [(name, kind, f[f"snapshots/{name}"]) for name, kind in PARTICLE_ATTRIBUTES if f"snapshots/{name}" in f]
+    attributes = [(name, kind, run.dataset(f"snapshots/{name}")) for name, kind in PARTICLE_ATTRIBUTES
+                  if f"snapshots/{name}" in run]
     for k in range(count):
         grid = _timed_grid(spheres, f"spheres_{k:06d}", times[k])
         n = position.shape[1]
@@ -97,14 +86,15 @@ def build_xdmf(f: h5py.File, reference: str) -> ET.Element:
         _data_item(_attribute(grid, "radius", "Scalar"), radius, reference)
         for name, kind, data in attributes:
             _snapshot_slab(_attribute(grid, name, kind), data, k, reference)
-    if LIQUID_MIDPLANE in f:
-        _liquid_grids(domain, f[LIQUID_MIDPLANE], times, reference)
+    if LIQUID_MIDPLANE in run:
+        _liquid_grids(domain, run, times, reference)
     return root
 
 
-def _liquid_grids(domain: ET.Element, velocity: h5py.Dataset, times: np.ndarray, reference: str) -> None:
+def _liquid_grids(domain: ET.Element, run: RunFile, times: np.ndarray, reference: str) -> None:
     """One plane of cell-centre nodes per snapshot: 3DCoRectMesh of 1 × ny × nx nodes (z, y, x order)."""
-    origin, spacing = slice_geometry(velocity, reference)
+    origin, spacing = run.midplane_geometry()
+    velocity = run.dataset(LIQUID_MIDPLANE)
     ny, nx = velocity.shape[1:3]
     liquid = ET.SubElement(domain, "Grid", Name="liquid_midplane", GridType="Collection", CollectionType="Temporal")
     for k in range(min(times.shape[0], velocity.shape[0])):
@@ -114,22 +104,6 @@ def _liquid_grids(domain: ET.Element, velocity: h5py.Dataset, times: np.ndarray,
         _xml_item(geometry, origin[::-1])  # XDMF lists the slowest axis first: (z, y, x)
         _xml_item(geometry, np.full(3, spacing))
         _snapshot_slab(_attribute(grid, "velocity", "Vector"), velocity, k, reference)
-
-
-def slice_geometry(velocity: h5py.Dataset, reference: str) -> tuple[np.ndarray, float]:
-    """(origin (3,) [m], spacing [m]) of the liquid mid-plane dataset; XdmfError if it cannot be placed."""
-    if velocity.ndim != 4 or velocity.shape[3] != 3:
-        raise XdmfError(f"{reference}:/{LIQUID_MIDPLANE} has shape {velocity.shape}: want (T, ny, nx, 3)")
-    missing = [name for name in ("origin", "spacing") if name not in velocity.attrs]
-    if missing:
-        raise XdmfError(f"{reference}:/{LIQUID_MIDPLANE} lacks the attribute(s) {', '.join(missing)} that place "
-                        "the slice (origin: (3,) [m], position of entry [0, 0]; spacing: [m]; see docs/VIEWER.md)")
-    origin = np.asarray(velocity.attrs["origin"], dtype=np.float64).ravel()
-    spacing = np.asarray(velocity.attrs["spacing"], dtype=np.float64).ravel()
-    if origin.shape != (3,) or spacing.shape != (1,) or not spacing[0] > 0.0:
-        raise XdmfError(f"{reference}:/{LIQUID_MIDPLANE}: attribute origin {origin} must have 3 entries and "
-                        f"spacing {spacing} be one number > 0")
-    return origin, float(spacing[0])
 
 
 def _timed_grid(collection: ET.Element, name: str, time: float) -> ET.Element:

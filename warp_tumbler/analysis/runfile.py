@@ -19,7 +19,7 @@ import h5py
 import numpy as np
 
 from warp_tumbler.analysis.core import RunAnalysis
-from warp_tumbler.output import RunFileError, open_run, reading, repair_hint
+from warp_tumbler.output import RunFile, RunFileError, repair_hint
 
 ANALYSIS_GROUP = "analysis"
 ANALYSIS_FORMAT = "warp-tumbler-analysis"
@@ -86,21 +86,18 @@ def run_medium(resolved: dict, name: str) -> str:
 def read_run(path: str | Path) -> RunData:
     """Read a run's scene numbers and finished snapshots (the length of /snapshots/time)."""
     path = Path(path)
-    with open_run(path) as f, reading(path):  # RunFileError: missing, not a run file, damaged
-        scene = f["scene"].attrs
-        snapshots = f["snapshots"]
-        count = snapshots["time"].shape[0]
-        resolved = json.loads(scene["resolved_json"]) if "resolved_json" in scene else {}
+    with RunFile(path) as run, run.reading():  # RunFileError: missing, not a run file, damaged
+        scene = run.scene
         name = str(scene.get("name", path.stem))
+        snapshots = run.snapshots("time", "position", "velocity")
         data = RunData(
-            path=path, name=name, medium=run_medium(resolved, name), status=str(f.attrs.get("status", "unknown")),
+            path=path, name=name, medium=run_medium(run.resolved_scene(), name),
+            status=str(run.attrs.get("status", "unknown")),
             drum_radius=float(scene["drum_radius"]), drum_width=float(scene["drum_width"]),
             angular_velocity=float(scene["angular_velocity"]), spin_up_time=float(scene.get("spin_up_time", 0.0)),
             gravity=np.asarray(scene.get("gravity", (0.0, -9.81, 0.0)), dtype=np.float64),
-            radius=np.asarray(f["particles/radius"][...], dtype=np.float64),
-            time=np.asarray(snapshots["time"][:count], dtype=np.float64),
-            position=np.asarray(snapshots["position"][:count], dtype=np.float64),
-            velocity=np.asarray(snapshots["velocity"][:count], dtype=np.float64))
+            radius=run.particles()["radius"],
+            **{key: np.asarray(value, dtype=np.float64) for key, value in snapshots.items()})
     if data.time.size == 0:
         raise RunFileError(f"{path}: holds no finished snapshot")
     return data
