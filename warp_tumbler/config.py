@@ -139,8 +139,16 @@ class NeighboursConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class FillConfig:
-    """[fill]: spheres placed on a jittered lattice low in the drum, then settled at rest."""
+    """[fill]: where the spheres start (a jittered lattice low in the drum, or a file) and their settling at rest."""
 
+    from_file: str | None = param(None, doc="omitted: the lattice fill below; else the spheres start from this "
+                                            "file (relative to the scene file's folder): a CSV with the header "
+                                            "line x,y,z or x,y,z,vx,vy,vz and one row per sphere, centres [m] and "
+                                            "velocities [m/s] (else at rest); or a warp-tumbler run file, whose "
+                                            "snapshot from_snapshot gives centres and velocities. Centres must lie "
+                                            "in the drum, overlaps be below d/10; the settling below still applies")
+    from_snapshot: int = param(-1, doc="with a run file as from_file: which snapshot, 0 the first, -1 the last "
+                                       "(negative counts from the end)")
     seed: int = param(1, ge=0, doc="random seed of the jitter (the fill is reproducible from it)")
     lattice_spacing: float = param(1.05, unit="d", ge=1.0, le=3.0, doc="lattice spacing in diameters")
     jitter: float = param(0.02, unit="d", ge=0.0, lt=0.5, doc="random offset of each site, in diameters")
@@ -473,6 +481,11 @@ def _check_scene(cfg: Config) -> None:
     if cfg.liquid is not None and cfg.liquid.time_scheme == "rk3" and not cfg.liquid.direct_forcing:
         raise ConfigError("[liquid] time_scheme = \"rk3\": needs coupling = \"direct\" (the seed's volume forcing and "
                           "rigid fit are a one-stage scheme)")
+    f = cfg.fill
+    if f.from_file is not None and not f.from_file.strip():
+        raise ConfigError(f"[fill] from_file = {f.from_file!r}: must name a file (leave it out for the lattice fill)")
+    if f.from_file is None and f.from_snapshot != -1:
+        raise ConfigError(f"[fill] from_snapshot = {f.from_snapshot}: needs [fill] from_file, a run file")
     if cfg.lubrication.enabled and cfg.liquid is None:
         raise ConfigError("[lubrication] enabled = true: needs a [liquid] table (lubrication acts in liquid only)")
     if cfg.output.record_start > cfg.run.duration:
@@ -497,6 +510,9 @@ def load_config(path: str | Path, overrides: dict | None = None) -> Config:
     for dotted, value in (overrides or {}).items():
         section, key = dotted.split(".", 1)
         data.setdefault(section, {})[key] = value
+    start = data.get("fill", {}).get("from_file") if isinstance(data.get("fill"), dict) else None
+    if isinstance(start, str) and start.strip():  # relative to the scene file, once: the resolved scene keeps it
+        data["fill"]["from_file"] = str(path.resolve().parent / start)
     try:
         return config_from_dict(data, source=str(path), toml_text=text)
     except ConfigError as e:

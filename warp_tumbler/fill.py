@@ -1,4 +1,5 @@
-"""Initial placement of the spheres: a jittered lattice filled from the bottom of the drum.
+"""Initial placement of the spheres: a jittered lattice filled from the bottom of the drum, or the
+centres (and velocities) of a file ([fill] from_file: a CSV, or a snapshot of a run file).
 
 Sites lie on stacked triangular layers (alternate layers shifted, as in hcp) inside the drum with a
 gap from every wall. The lowest `count` sites are kept and each is moved by a random offset of at
@@ -9,6 +10,8 @@ most `jitter` diameters inside a ball, so no two spheres overlap as long as
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -95,3 +98,89 @@ def lattice_fill(
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     distance = jitter * diameter * rng.random(count) ** (1.0 / 3.0)  # uniform in the ball
     return chosen + direction * distance[:, None]
+
+
+CSV_COLUMNS = (("x", "y", "z"), ("x", "y", "z", "vx", "vy", "vz"))
+
+
+@dataclass(frozen=True, kw_only=True)
+class FileStart:
+    """Sphere centres [m] (N, 3) and velocities [m/s] (N, 3) or None, read from [fill] from_file."""
+
+    position: np.ndarray
+    velocity: np.ndarray | None
+    record: dict
+    """What /scene records of it: start_from (the file), and for a run file start_snapshot and start_time [s]."""
+
+
+def start_from_file(*, path: str, snapshot: int, count: int) -> FileStart:
+    """Read the start of `count` spheres from a CSV or a run file's snapshot (`snapshot`, negative
+    from the end); ConfigError naming [fill] from_file (or from_snapshot) for a missing or unreadable
+    file, the wrong columns or number of spheres, or values that are not finite."""
+    from warp_tumbler.output import has_hdf5_signature
+
+    label = f"[fill] from_file = {path!r}"
+    file = Path(path)
+    if not file.is_file():
+        raise ConfigError(f"{label}: {'is a folder' if file.is_dir() else 'no such file'}")
+    if has_hdf5_signature(file):
+        start = _start_from_run(file, snapshot, label)
+    else:
+        if snapshot != -1:
+            raise ConfigError(f"[fill] from_snapshot = {snapshot}: only for a run file; {path!r} is a CSV")
+        start = _start_from_csv(file, label)
+    found = start.position.shape[0]
+    if found != count:
+        raise ConfigError(f"{label}: holds {found} spheres, [particles] count = {count}")
+    for name, values in (("centre", start.position), ("velocity", start.velocity)):
+        if values is not None and not np.isfinite(values).all():
+            i = int(np.flatnonzero(~np.isfinite(values).all(axis=1))[0])
+            raise ConfigError(f"{label}: sphere {i} has a {name} that is not finite ({values[i].tolist()})")
+    return start
+
+
+def _start_from_csv(file: Path, label: str) -> FileStart:
+    try:
+        with open(file, encoding="utf-8") as f:
+            header = f.readline()
+            names = tuple(c.strip().lower() for c in header.split(","))
+            if names not in CSV_COLUMNS:
+                raise ConfigError(f"{label}: the header line is {header.strip()!r}; want "
+                                  + " or ".join(",".join(c) for c in CSV_COLUMNS))
+            rows = [line for line in f if line.strip()]
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{label}: cannot read ({getattr(e, 'strerror', None) or e})") from None
+    table = np.empty((len(rows), len(names)))
+    for k, line in enumerate(rows):
+        values = line.split(",")
+        if len(values) != len(names):
+            raise ConfigError(f"{label}: row {k + 1} has {len(values)} columns, the header names {len(names)} "
+                              f"({','.join(names)})")
+        try:
+            table[k] = [float(v) for v in values]
+        except ValueError:
+            raise ConfigError(f"{label}: row {k + 1} is not {len(names)} numbers: {line.strip()!r}") from None
+    return FileStart(position=table[:, :3], velocity=table[:, 3:] if len(names) == 6 else None,
+                     record={"start_from": str(file)})
+
+
+def _start_from_run(file: Path, snapshot: int, label: str) -> FileStart:
+    from warp_tumbler.output import RunFile, RunFileError
+
+    try:
+        with RunFile(file) as run:
+            count = run.snapshot_count
+            index = snapshot + count if snapshot < 0 else snapshot
+            if not 0 <= index < count:
+                raise ConfigError(f"[fill] from_snapshot = {snapshot}: {file} holds {count} finished snapshots "
+                                  f"(0 to {count - 1}, or -{count} to -1)" if count else
+                                  f"{label}: holds no finished snapshot")
+            row = run.snapshot(index, ("position", "velocity"))
+    except RunFileError as e:
+        raise ConfigError(f"{label}: {e}") from None
+    if "position" not in row:
+        raise ConfigError(f"{label}: not a warp-tumbler run file (no /snapshots/position)")
+    velocity = row.get("velocity")
+    return FileStart(position=np.asarray(row["position"], dtype=np.float64),
+                     velocity=None if velocity is None else np.asarray(velocity, dtype=np.float64),
+                     record={"start_from": str(file), "start_snapshot": np.int64(index), "start_time": row["time"]})

@@ -213,7 +213,7 @@ def damaged(path: str | Path, error: BaseException) -> RunFileError:
                         "it held is lost: run the scene again")
 
 
-def _has_hdf5_signature(path: Path) -> bool:
+def has_hdf5_signature(path: Path) -> bool:
     """Whether HDF5's signature is where HDF5 looks for it (offset 0, 512, 1024, 2048, ...)."""
     size = path.stat().st_size
     with open(path, "rb") as f:
@@ -241,7 +241,7 @@ def open_run(path: str | Path) -> h5py.File:
         return h5py.File(path, "r")
     except OSError as e:
         error = e
-    if not _has_hdf5_signature(path):
+    if not has_hdf5_signature(path):
         raise RunFileError(f"{path}: not an HDF5 file (not a run file of warp-tumbler simulate)")
     if "unable to lock file" in str(error):
         raise _locked(path)

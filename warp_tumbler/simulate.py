@@ -28,6 +28,12 @@ def add_cli(sub):
                         "while another process is writing it)")
     p.add_argument("--mkdir", action="store_true", help="create --out's folder (and its parents) if missing")
     p.add_argument("--duration", type=float, default=None, help="simulated time after spin-up starts [s]")
+    p.add_argument("--start-from", type=Path, default=None, metavar="FILE",
+                   help="start the spheres from FILE instead of the lattice fill ([fill] from_file; relative to the "
+                        "current folder): a CSV with the header x,y,z or x,y,z,vx,vy,vz [m, m/s], or a run file, "
+                        "whose last snapshot is taken (or --start-snapshot K)")
+    p.add_argument("--start-snapshot", type=int, default=None, metavar="K",
+                   help="with a run file as the start: its snapshot K, 0 the first, -1 the last ([fill] from_snapshot)")
     p.add_argument("--resume", type=Path, default=None, metavar="RUN.h5",
                    help="continue RUN.h5 from its last checkpoint, appending the remaining snapshots to it "
                         "(same scene and warp-tumbler version; the same device repeats the run bit for bit)")
@@ -103,7 +109,8 @@ def run_simulate(args: argparse.Namespace) -> int:
     except GoOnAtShorterStep as go_on:
         for _ in range(MAX_STEP_RETRIES):
             again = argparse.Namespace(**{**vars(args), "resume": go_on.out, "config": None, "out": None,
-                                          "overwrite": False, "duration": None,
+                                          "overwrite": False, "duration": None, "start_from": None,
+                                          "start_snapshot": None,
                                           "fluid_time_step": go_on.fluid_time_step})
             try:
                 return resume(again, rerun_target, log_every)
@@ -122,6 +129,10 @@ def start_run(args: argparse.Namespace, rerun_target, log_every) -> int:
     from warp_tumbler.errors import UserError
 
     overrides = {"run.duration": args.duration} if args.duration is not None else {}
+    if args.start_from is not None:
+        overrides["fill.from_file"] = str(args.start_from.resolve())
+    if args.start_snapshot is not None:
+        overrides["fill.from_snapshot"] = args.start_snapshot
     cfg = load_config(args.config or DEFAULT_SCENE, overrides)  # validated after the override
     if args.fluid_time_step is not None:
         cfg = with_fluid_time_step(cfg, args.fluid_time_step)
@@ -333,7 +344,8 @@ def resume(args: argparse.Namespace, rerun_target, log_every) -> int:
     path = args.resume
     label = f"--resume {path}"
     for option, given in (("--out", args.out is not None), ("--overwrite", args.overwrite),
-                          ("--duration", args.duration is not None)):
+                          ("--duration", args.duration is not None), ("--start-from", args.start_from is not None),
+                          ("--start-snapshot", args.start_snapshot is not None)):
         if given:
             raise UserError(f"{label}: {option} cannot be given with --resume (the run keeps its file and scene)")
     if not path.exists():
@@ -366,6 +378,10 @@ def resume(args: argparse.Namespace, rerun_target, log_every) -> int:
     # a deterministic run stays so when resumed (the same kernels, so the same bits on the same device)
     apply_determinism(args.deterministic or attrs.get("deterministic") == "run_to_run")
     sim = build_simulation(cfg, device=device, use_graph=not args.no_graph)
+    if cfg.fill.from_file is not None and sim.speed_limit != float(scene.get("speed_limit", sim.speed_limit)):
+        # the start sets the runaway speed (its speeds and overlaps): a changed file would change the run
+        raise UserError(f"{label}: [fill] from_file = {cfg.fill.from_file!r} differs from the file the run started "
+                        f"from (runaway speed {sim.speed_limit:.6g} m/s, the run's {float(scene['speed_limit']):.6g})")
     try:
         point.check_layout(sim.checkpoint_fields())
     except RunFileError as e:

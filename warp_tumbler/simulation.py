@@ -27,7 +27,7 @@ import numpy as np
 import warp as wp
 
 from warp_tumbler.config import Config, ConfigError, config_to_dict
-from warp_tumbler.fill import lattice_fill
+from warp_tumbler.fill import lattice_fill, start_from_file
 from warp_tumbler.kernels import grid as gk
 from warp_tumbler.model import build_model, dem_step_limits, make_state
 from warp_tumbler.stepper import DEMStepper
@@ -42,6 +42,10 @@ RUNAWAY_SPEED_FACTOR = 10.0
 RUNAWAY_IMPACT_OVERLAP = 0.1
 # cell indices are 32-bit integers in the grid kernels
 MAX_GRID_CELLS = 2**31 - 1
+# a start read from a file ([fill] from_file) may overlap a partner or a wall by at most this share
+# of d: a settled bed of these contact laws overlaps by ~1% d, and d/10 is the impact overlap the
+# runaway speed treats as unresolved (RUNAWAY_IMPACT_OVERLAP), so a deeper start is a file error
+FILE_START_OVERLAP = 0.1
 
 
 class _IntervalRejected(Exception):
@@ -260,13 +264,15 @@ def runaway_speed_limit(cfg: Config, *, initial_speed: float = 0.0, initial_over
     return max(RUNAWAY_SPEED_FACTOR * scene, RUNAWAY_IMPACT_OVERLAP * p.diameter * spring_rate)
 
 
-def check_initial_state(cfg: Config, position: np.ndarray, velocity: np.ndarray | None) -> np.ndarray:
+def check_initial_state(cfg: Config, position: np.ndarray, velocity: np.ndarray | None, *,
+                        label: str = "initial positions") -> np.ndarray:
     """Refuse given sphere centres [m] (N, 3) that are not finite or lie outside the drum, and
-    velocities [m/s] that are not finite; returns the positions as float64."""
+    velocities [m/s] that are not finite; returns the positions as float64. label: what the errors
+    name as the source of the positions."""
     n = cfg.particles.count
     position = np.asarray(position, dtype=np.float64)
     if position.shape != (n, 3) or not np.isfinite(position).all():
-        raise ConfigError(f"initial positions: need {n} finite centres, shape ({n}, 3); got shape {position.shape}")
+        raise ConfigError(f"{label}: need {n} finite centres, shape ({n}, 3); got shape {position.shape}")
     if velocity is not None:
         velocity = np.asarray(velocity, dtype=np.float64)
         if velocity.shape != (n, 3) or not np.isfinite(velocity).all():
@@ -277,7 +283,7 @@ def check_initial_state(cfg: Config, position: np.ndarray, velocity: np.ndarray 
     outside = (np.hypot(x, y) > drum.radius) | (z < 0.0) | (z > drum.width)
     if outside.any():
         i = int(np.flatnonzero(outside)[0])
-        raise ConfigError(f"initial positions: sphere {i} at {_point(position[i])} m has its centre outside the drum "
+        raise ConfigError(f"{label}: sphere {i} at {_point(position[i])} m has its centre outside the drum "
                           f"(radius {drum.radius!r} m, 0 <= z <= {drum.width!r} m)")
     return position
 
@@ -379,7 +385,9 @@ class Simulation:
     the recording loop.
 
     `position` / `velocity` (N, 3) replace the lattice fill and the rest it starts from; centres
-    outside the drum and spheres overlapping by more than their smaller radius are refused."""
+    outside the drum and spheres overlapping by more than their smaller radius are refused. Without
+    them, [fill] from_file gives the start (overlaps above FILE_START_OVERLAP d refused), else the
+    lattice fill. `start_record`: what /scene records of where the start came from."""
 
     def __init__(self, cfg: Config, *, device: str, duration: float | None = None, use_graph: bool = True,
                  position: np.ndarray | None = None, velocity: np.ndarray | None = None):
@@ -389,8 +397,15 @@ class Simulation:
         self.plan = plan_run(cfg, duration)
         self.model = build_model(cfg, device=device, dt=self.plan.dt)
         given = position is not None
+        overlap_limit, label = None, "initial positions"
+        self.start_record = {"start_from": "arrays" if given else "lattice"}
+        if not given and cfg.fill.from_file is not None:
+            start = start_from_file(path=cfg.fill.from_file, snapshot=cfg.fill.from_snapshot,
+                                    count=cfg.particles.count)
+            position, velocity, self.start_record = start.position, start.velocity, start.record
+            overlap_limit, label, given = FILE_START_OVERLAP, f"[fill] from_file = {cfg.fill.from_file!r}", True
         if given:
-            position = check_initial_state(cfg, position, velocity)
+            position = check_initial_state(cfg, position, velocity, label=label)
         else:
             position = lattice_fill(count=cfg.particles.count, diameter=cfg.particles.diameter,
                                     drum_radius=cfg.drum.radius, drum_width=cfg.drum.width,
@@ -414,7 +429,7 @@ class Simulation:
                                       use_graph=use_graph)
             self.settle_stepper = self.stepper
             dem_steppers = (self.stepper,)
-        initial_overlap = self._deepest_initial_overlap() if given else 0.0
+        initial_overlap = self._deepest_initial_overlap(share_of_diameter=overlap_limit, label=label) if given else 0.0
         initial_speed = float(np.linalg.norm(velocity, axis=1).max(initial=0.0)) if velocity is not None else 0.0
         self.speed_limit = runaway_speed_limit(cfg, initial_speed=initial_speed, initial_overlap=initial_overlap)
         for stepper in dem_steppers:  # before any block is captured
@@ -433,10 +448,12 @@ class Simulation:
         self.wall_time_offset = 0.0  # wall seconds of the run before this process (a resumed run)
         self.readout = SlotReadout(self)  # after the steppers: it holds their read-out arrays
 
-    def _deepest_initial_overlap(self) -> float:
+    def _deepest_initial_overlap(self, *, share_of_diameter: float | None = None,
+                                 label: str = "initial positions") -> float:
         """Deepest sphere-sphere or sphere-wall overlap of the initial positions [m] (host, from the
         neighbour list just built); refuses a pair overlapping by more than its smaller radius, which
-        no soft contact resolves (the spheres would be shot apart)."""
+        no soft contact resolves (the spheres would be shot apart), or, with share_of_diameter, a
+        pair or a wall overlapping by more than that share of d."""
         x = self.state.position.numpy()
         r = self.model.particle_radius.numpy().astype(np.float64)
         partner, count = self.state.neighbour_partner.numpy(), self.state.neighbour_count.numpy()
@@ -444,13 +461,24 @@ class Simulation:
         i = np.broadcast_to(np.arange(partner.shape[1]), partner.shape)[listed]
         j = partner[listed]
         overlap = r[i] + r[j] - np.linalg.norm(x[j] - x[i], axis=1)
-        too_deep = overlap > np.minimum(r[i], r[j])
+        if share_of_diameter is None:
+            limit, what = np.minimum(r[i], r[j]), "a radius"
+        else:
+            limit, what = share_of_diameter * (r[i] + r[j]), f"{share_of_diameter:g} d"
+        too_deep = overlap > limit
         if too_deep.any():
             k = int(np.flatnonzero(too_deep)[0])
-            raise ConfigError(f"initial positions: spheres {i[k]} and {j[k]} overlap by {overlap[k]:.3g} m, more than "
-                              f"a radius ({min(r[i[k]], r[j[k]]):.3g} m); separate them")
+            raise ConfigError(f"{label}: spheres {i[k]} and {j[k]} overlap by {overlap[k]:.3g} m, more than "
+                              f"{what} ({limit[k]:.3g} m); separate them")
         drum = self.cfg.drum
         wall = np.stack([np.hypot(x[:, 0], x[:, 1]) + r - drum.radius, r - x[:, 2], x[:, 2] + r - drum.width])
+        if share_of_diameter is not None and wall.size:
+            deepest = wall.max(axis=0)
+            k = int(np.argmax(deepest))
+            if deepest[k] > share_of_diameter * 2.0 * r[k]:
+                raise ConfigError(f"{label}: sphere {k} at {_point(x[k])} m overlaps the drum's wall by "
+                                  f"{deepest[k]:.3g} m, more than {share_of_diameter:g} d "
+                                  f"({share_of_diameter * 2.0 * r[k]:.3g} m)")
         return float(max(overlap.max(initial=0.0), wall.max(initial=0.0)))
 
     # -- phases ---------------------------------------------------------------------------------
@@ -879,6 +907,7 @@ class Simulation:
                 "checkpoint_interval": plan.checkpoint_every * plan.snapshot_interval,
                 "speed_limit": self.speed_limit,
                 "skin": m.skin,
+                **self.start_record,
                 **({"max_fluid_dt": plan.max_substeps_per_fluid_step * plan.dt} if plan.live else {}),
                 **({"fluid_dt": plan.fluid_dt, "substeps_per_fluid_step": plan.substeps_per_fluid_step,
                     "liquid_density": cfg.liquid.density, "liquid_viscosity": cfg.liquid.dynamic_viscosity,
