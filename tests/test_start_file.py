@@ -3,6 +3,7 @@ what cannot be a start is refused with the key named. Start positions are compar
 file's centres are the state's, and a snapshot stores them as float32."""
 
 import re
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -16,7 +17,7 @@ from warp_tumbler.simulation import Simulation
 COUNT, DIAMETER = 40, 0.006  # configs/test_tiny.toml
 
 
-def tiny_scene(folder, fill_lines: str, name="start") -> "Path":  # noqa: F821
+def tiny_scene(folder: Path, fill_lines: str, name="start") -> Path:
     """test_tiny without settling (t = 0 is the start itself), 0.04 s, with extra [fill] lines."""
     text = builtin_scene_path("test_tiny").read_text()
     text = text.replace("[fill]\n", f"[fill]\nsettle = false\n{fill_lines}\n", 1).replace("duration = 0.2",

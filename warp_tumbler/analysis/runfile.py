@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
