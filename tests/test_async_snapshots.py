@@ -34,13 +34,13 @@ def scene_file(tmp_path, name: str, output_lines: str, duration: float | None = 
 def test_async_and_sync_readout_write_the_same_file(tmp_path, monkeypatch, device, scene, lines, duration):
     path = scene_file(tmp_path, scene, lines, duration)
     finished_at = []  # the slot the state is at when a slot's read-out is waited for
-    original = Simulation._finish_slot
+    original = Simulation._read_slot
 
     def spy(self, *args, **kwargs):
         finished_at[-1].append(self.snapshot_index)
         return original(self, *args, **kwargs)
 
-    monkeypatch.setattr(Simulation, "_finish_slot", spy)
+    monkeypatch.setattr(Simulation, "_read_slot", spy)
     # On CUDA the liquid's atomics (spreading, reductions) add in no fixed order, so two liquid runs
     # differ by rounding whatever the read-out (H200, 2026-12-13: a sphere's spin off by 0.26 of
     # 4.7 rad/s after 0.04 s); in Warp's deterministic mode they repeat bit for bit. The CPU and

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import sys
 from fractions import Fraction
 
 import numpy as np
@@ -51,17 +52,20 @@ from warp_tumbler.kernels import coupling as ck
 from warp_tumbler.markers import ImmersedBoundary
 from warp_tumbler.model import Model, State
 from warp_tumbler.scene import LiquidScene
-from warp_tumbler.stepper import DEMStepper, GraphStepper
+from warp_tumbler.errors import SimulationError
+from warp_tumbler.stepper import DEMStepper, Stepper
 
 FLUID_STEPS_PER_BLOCK = 2  # the two liquid states ping-pong
 
 
-class LiquidStepper(GraphStepper):
+class LiquidStepper(Stepper):
     """Advances spheres and liquid together by blocks of two fluid steps (see the module doc).
 
-    Exposes what Simulation uses of a DEMStepper (advance, block_time, time, status, contact_count,
-    take_max_overlap, kinetic_energy) plus the liquid's read-outs.
+    The Stepper interface (stepper.py) with the liquid's read-outs, checkpoint arrays, snapshot
+    fields and checks.
     """
+
+    unstable_step_advice = ", or lower [liquid] time_step"
 
     def __init__(self, liquid: LiquidScene, model: Model, state: State, *, fluid_dt: float,
                  substeps_per_fluid_step: int, use_graph: bool = True, record_forcing: bool | None = None):
@@ -80,6 +84,7 @@ class LiquidStepper(GraphStepper):
         self.stage_span = 1.0  # the share of fluid_dt the stage being recorded advances
         self.prescribed, self.prescribed_velocity = liquid.prescribed, liquid.prescribed_velocity
         self.prescribed_count = liquid.prescribed_count
+        self.unconverged_said = 0  # capped pressure solves already said (check_limits)
         self.prescribed_angular_velocity = wp.zeros(model.particle_count, dtype=wp.vec3, device=self.device)
         self._start_prescribed()
         self.record_forcing = self.prescribed_count > 0 if record_forcing is None else bool(record_forcing)
@@ -524,18 +529,128 @@ class LiquidStepper(GraphStepper):
     def pressure_stats(self):
         return self.solver.pressure.stats()
 
-    def readout_arrays(self) -> dict:
-        """name -> device array of what a snapshot slot reads of the liquid besides the mid-plane: the
-        pressure solver's scalars and counters (the last solve's statistics) and the sticky stability
-        record (the flags). Copied on the stream; read with fluid.PressureSolveStats.from_host /
-        StabilityReport.from_host."""
+    def readout_arrays(self) -> tuple[dict, dict]:
+        """Every slot: the sticky stability record (the flags); recorded slots: the mid-plane and the
+        pressure solver's scalars and counters (the last solve's statistics). Copied on the stream;
+        read with fluid.StabilityReport.from_host / PressureSolveStats.from_host."""
         record = self.solver.record_arrays()
-        return {name: record[name] for name in ("pressure_scalars", "pressure_counters", "stability_record")}
+        return ({"stability_record": record["stability_record"]},
+                {"midplane": self.midplane, **{name: record[name] for name in ("pressure_scalars", "pressure_counters")}})
+
+    def enqueue_recorded_readout(self):
+        self.enqueue_midplane_velocity()
+
+    def reset_peak_rate(self):
+        """Start the record of the smallest limit anew (live step control, once per slot)."""
+        self.solver.reset_peak_rate()
+
+    def midplane_geometry(self) -> tuple:
+        nx, ny, _ = self.grid.shape
+        return ny, nx, self.midplane_origin(), self.grid.spacing
+
+    def snapshot_values(self, readout: dict) -> dict:
+        from warp_tumbler.fluid import PressureSolveStats, StabilityReport
+
+        stats = PressureSolveStats.from_host(readout["pressure_scalars"], readout["pressure_counters"])
+        return dict(liquid_velocity_midplane=readout["midplane"], pressure_iterations=stats.iterations,
+                    pressure_residual=stats.relative_residual, pressure_unconverged_solves=stats.unconverged_solves,
+                    fluid_worst_step_ratio=StabilityReport.from_host(readout["stability_record"]).worst_ratio)
+
+    def metadata(self) -> dict:
+        g = self.grid
+        return {"liquid_density": self.fluid_density, "liquid_viscosity": self.fluid_viscosity,
+                "grid_shape": np.asarray(g.shape), "grid_spacing": g.spacing, "grid_origin": np.asarray(g.origin)}
+
+    def start_run(self):
+        self.reset_liquid()  # liquid at rest around the settled bed
+
+    def restored(self, *, retimed: bool):
+        if retimed:  # an AB2 history belongs to the old step: the first step is forward Euler
+            self.fluid.has_tendency.zero_()
+        self.unconverged_said = self.pressure_stats().unconverged_solves  # counted (and said) by the earlier run
+
+    # -- checks (a slot's read-out) ------------------------------------------------------------------
+
+    def nonfinite_locations(self, readout: dict) -> list[str]:
+        from warp_tumbler.fluid import StabilityReport
+
+        report = StabilityReport.from_host(readout["stability_record"])
+        return [self._locate_nonfinite_liquid()] if report.nonfinite_checks else []
+
+    def check_limits(self, readout: dict, during: str):
+        """Capped pressure solves ([liquid] pressure_unconverged), then the fluid step's explicit
+        limits: SimulationError, with the shorter step to go on with where one would do."""
+        from warp_tumbler.fluid import FluidStabilityError, StabilityReport
+        from warp_tumbler.step_control import LIQUID_STEP_SAFETY
+
+        if "pressure_counters" in readout:
+            self._check_pressure_solves(during, readout)
+        if not StabilityReport.from_host(readout["stability_record"]).violations:
+            return
+        try:
+            self.solver.raise_if_unstable()
+        except FluidStabilityError as e:
+            # the sticky worst dt/limit (of the report that tripped) says how much shorter the step had to be
+            worst = e.report.worst_ratio
+            hint, shorter = "", None
+            if math.isfinite(worst) and worst > 1.0:
+                # the stepper's step: a live one's is no longer the plan's first
+                shorter = LIQUID_STEP_SAFETY * self.fluid_dt / worst
+                hint = (f" to {shorter:.3g} s or less ({LIQUID_STEP_SAFETY} of "
+                        f"the step the worst check allowed; the flow may grow faster still)")
+            raise SimulationError(f"while {during}: {e}; lower [liquid] time_step{hint}",
+                                  fluid_time_step=shorter) from None
+
+    def _check_pressure_solves(self, during: str, readout: dict):
+        """[liquid] pressure_unconverged: solves that stopped at the iteration cap since the last check
+        stop the run or are said on stderr (the counter is sticky on the device; the run file keeps it
+        per snapshot)."""
+        from warp_tumbler.fluid import PressureSolveStats
+
+        stats = PressureSolveStats.from_host(readout["pressure_scalars"], readout["pressure_counters"])
+        new = stats.unconverged_solves - self.unconverged_said
+        if new <= 0:
+            return
+        self.unconverged_said = stats.unconverged_solves
+        options = self.solver.model.pressure
+        message = (f"{new} pressure solve(s) stopped at [liquid] pressure_max_iterations = "
+                   f"{options.max_iterations} above pressure_tolerance = {options.tolerance:g} while "
+                   f"{during} ({stats.unconverged_solves} in all; the last ended at a relative residual of "
+                   f"{stats.relative_residual:.3g})")
+        if self.scene.pressure_unconverged == "stop":
+            raise SimulationError(message + "; raise pressure_max_iterations or lower the fluid step "
+                                  "([liquid] pressure_unconverged = \"stop\")")
+        print("warning: " + message, file=sys.stderr, flush=True)
+
+    def _locate_nonfinite_liquid(self) -> str:
+        grid = self.grid
+        h, origin = grid.spacing, np.asarray(grid.origin)
+        for state in self.fluid_states:
+            fields = {f"velocity_{a}": c for a, c in zip("xyz", state.velocity.components)}
+            fields.update(density=state.density, viscosity=state.viscosity, pressure=state.pressure)
+            for name, array in fields.items():
+                values = array.numpy()
+                bad = np.argwhere(~np.isfinite(values))
+                if bad.size:
+                    index = bad[0]
+                    # a face sits on the lower cell boundary along its own axis, at centres along the others
+                    offset = np.full(3, 0.5)
+                    if name.startswith("velocity"):
+                        offset["xyz".index(name[-1])] = 0.0
+                    where = origin + h * (index + offset)
+                    kind = "face" if name.startswith("velocity") else "cell"
+                    return (f"{len(bad)} value(s) of liquid {name}, the first at {kind} "
+                            f"{tuple(int(c) for c in index)}, at {_point(where)} m")
+        return "the liquid (flagged by a step, not in the current fields)"
 
     def checkpoint_arrays(self) -> dict:
-        """name -> device array of the liquid's share of a checkpoint (docs/FORMAT.md): the fluid state
-        after a whole block (the other ping-pong state is rebuilt from it within the next step), the
-        solver's carried records, and any per-sphere record kept across steps."""
+        """The DEM's share and, under "liquid/", the liquid's (docs/FORMAT.md)."""
+        return {**self.dem.state_arrays(), **{f"liquid/{name}": a for name, a in self.liquid_arrays().items()}}
+
+    def liquid_arrays(self) -> dict:
+        """name -> device array of the liquid's share of a checkpoint: the fluid state after a whole
+        block (the other ping-pong state is rebuilt from it within the next step), the solver's
+        carried records, and any per-sphere record kept across steps."""
         fluid = self.fluid
         arrays = {f"velocity_{axis}": c for axis, c in zip("xyz", fluid.velocity.components)}
         for name in ("pressure", "pressure_increment", "density", "viscosity", "has_tendency"):
@@ -557,6 +672,10 @@ class LiquidStepper(GraphStepper):
         the change of the liquid's momentum inside). Needs record_forcing."""
         return (-self.forcing_impulse.numpy().sum(axis=1).astype(np.float64),
                 -self.forcing_angular_impulse.numpy().sum(axis=1).astype(np.float64))
+
+
+def _point(x) -> str:
+    return "(" + ", ".join(f"{float(c):.4g}" for c in x) + ")"
 
 
 def substep_multiple(time_scheme: str) -> int:

@@ -111,6 +111,8 @@ class LiquidScene:
     """[liquid] exclusion_gap_cells in metres (0: off)."""
     exclusion_volume: bool
     dry_contacts: bool
+    pressure_unconverged: str
+    """[liquid] pressure_unconverged: "warn" or "stop"."""
     """[liquid] hydrodynamics_in_contact = false (with spheres present)."""
 
     @property
@@ -211,6 +213,7 @@ def build_liquid_scene(cfg: Config, model: Model) -> LiquidScene:
         drum_radius=cfg.drum.radius, drum_width=cfg.drum.width,
         exclusion_gap=liquid.exclusion_gap_cells * h, exclusion_volume=liquid.exclusion_volume,
         dry_contacts=not liquid.hydrodynamics_in_contact and n > 0,
+        pressure_unconverged=liquid.pressure_unconverged,
     )
 
 

@@ -234,6 +234,7 @@ def record(sim, writer, logger, rerun_target, *, out: Path, quiet: bool, device:
     the snapshot dict alone)."""
     import warp as wp
 
+    from warp_tumbler.callbacks import Checkpointer, OnSnapshot, ProgressReport
     from warp_tumbler.progress import Progress
     from warp_tumbler.simulation import SimulationError
 
@@ -274,18 +275,16 @@ def record(sim, writer, logger, rerun_target, *, out: Path, quiet: bool, device:
                               seed=fill.seed)
             writer.start_checkpoint(sim.checkpoint_fields())
             writer.start_snapshots(sim.snapshot_fields())
-        on_snapshot = writer.write_snapshot
-        if logger is not None:
-            def on_snapshot(snapshot):
-                writer.write_snapshot(snapshot)  # the file first: logging never costs a snapshot
-                logger.on_snapshot(snapshot)
-
-        def on_checkpoint(progress_record):
+        def write_checkpoint(progress_record):
             writer.write_checkpoint(sim.checkpoint_values(),
                                     progress={**progress_record, "snapshot_count": writer.snapshot_count})
 
-        sim.run(on_snapshot=on_snapshot, progress=progress, on_checkpoint=on_checkpoint, overlap_writes=True,
-                async_readout=async_readout)
+        # the writer and the viewer use the snapshot dict alone; the file first: logging never costs a snapshot
+        callbacks = [OnSnapshot(writer.write_snapshot, reads_device=False)]
+        if logger is not None:
+            callbacks.append(OnSnapshot(logger.on_snapshot, reads_device=False))
+        callbacks += [Checkpointer(write_checkpoint), ProgressReport(progress)]
+        sim.run(callbacks=callbacks, async_readout=async_readout)
         status = "complete"
     except SimulationError as e:
         status = f"failed: {e}"

@@ -19,23 +19,22 @@ Guards (docs/FORMAT.md, "Robustness"):
 from __future__ import annotations
 
 import math
-import sys
 import time as wallclock
 from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
+from warp_tumbler.callbacks import Slot
 from warp_tumbler.config import Config, ConfigError, config_to_dict
+from warp_tumbler.errors import SimulationError
 from warp_tumbler.fill import lattice_fill, start_from_file
 from warp_tumbler.kernels import grid as gk
 from warp_tumbler.model import dem_step_limits, make_state
 from warp_tumbler.scene import build_scene
+from warp_tumbler.step_control import LIQUID_STEP_SAFETY
 from warp_tumbler.stepper import DEMStepper
 
-# a fluid step lowered by adapt_time_step is this share of the smallest limit: the CFL and
-# advection limits are taken at the drum's speed, which avalanches exceed
-LIQUID_STEP_SAFETY = 0.8
 # the default runaway speed: this many times the fastest speed the scene can give a sphere ...
 RUNAWAY_SPEED_FACTOR = 10.0
 # ... and at least the approach speed at which a head-on impact overlaps this share of d (ten
@@ -57,15 +56,6 @@ class _IntervalRejected(Exception):
     def __init__(self, error: "SimulationError", peak_rate: float):
         super().__init__(str(error))
         self.error, self.peak_rate = error, peak_rate
-
-
-class SimulationError(RuntimeError):
-    """The run cannot go on (a device flag was raised); the output written so far is kept.
-    fluid_time_step: for a fluid step past an explicit limit, the shorter step [s] to go on with."""
-
-    def __init__(self, message: str, *, fluid_time_step: float | None = None):
-        super().__init__(message)
-        self.fluid_time_step = fluid_time_step
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -319,21 +309,18 @@ class SlotReadout:
 
     def __init__(self, sim: "Simulation"):
         self.device = wp.get_device(sim.device)
-        liquid = sim.stepper if sim.cfg.is_liquid else None
-        self.dem = liquid.dem if liquid is not None else sim.stepper
-        self.liquid = liquid
+        self.stepper = sim.stepper
+        self.dem = sim.stepper.dem
         s = sim.state
+        every_slot, recorded_only = self.stepper.readout_arrays()
         self.every_slot = {"status_flags": s.status_flags, "step_counter": s.step_counter, "position": s.position,
                            "velocity": s.velocity, "angular_velocity": s.angular_velocity,
-                           "peak_speed": self.dem.peak_speed}
+                           "peak_speed": self.dem.peak_speed, **every_slot}
         self.recorded_only = {"contact_total": self.dem.contact_total, "max_overlap": s.max_overlap}
-        if liquid is not None:
-            arrays = liquid.readout_arrays()
-            self.every_slot["stability_record"] = arrays.pop("stability_record")
-            self.recorded_only.update(midplane=liquid.midplane, **arrays)
+        self.stepper_recorded = recorded_only
         pinned = self.device.is_cuda  # what makes a CUDA copy asynchronous; the CPU device has no driver for it
         self.host = {name: wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=pinned)
-                     for name, a in {**self.every_slot, **self.recorded_only}.items()}
+                     for name, a in {**self.every_slot, **self.recorded_only, **recorded_only}.items()}
         self.event = wp.Event(self.device) if self.device.is_cuda else None
         self.pending: bool | None = None  # whether the enqueued read-out is a recorded slot's; None: none
         # live step control reads the smallest limit of each interval: its record starts anew here
@@ -344,14 +331,13 @@ class SlotReadout:
         for name, array in self.every_slot.items():
             wp.copy(self.host[name], array)
         if self.reset_peak_rate:
-            self.liquid.solver.reset_peak_rate()
+            self.stepper.reset_peak_rate()
         if recorded:
             wp.copy(self.host["contact_total"], self.dem.enqueue_contact_count())
             self.dem.enqueue_take_max_overlap(self.host["max_overlap"])
-            if self.liquid is not None:
-                wp.copy(self.host["midplane"], self.liquid.enqueue_midplane_velocity())
-                for name in ("pressure_scalars", "pressure_counters"):
-                    wp.copy(self.host[name], self.recorded_only[name])
+            self.stepper.enqueue_recorded_readout()
+            for name, array in self.stepper_recorded.items():
+                wp.copy(self.host[name], array)
         if self.event is not None:
             wp.get_stream(self.device).record_event(self.event)
         self.pending = recorded
@@ -363,7 +349,7 @@ class SlotReadout:
             raise RuntimeError("SlotReadout.wait: nothing enqueued")
         if self.event is not None:
             wp.synchronize_event(self.event)
-        names = [*self.every_slot, *(self.recorded_only if self.pending else ())]
+        names = [*self.every_slot, *((*self.recorded_only, *self.stepper_recorded) if self.pending else ())]
         self.pending = None
         # copies: the buffers are the next slot's
         return {name: self.host[name].numpy().copy() for name in names}
@@ -395,7 +381,6 @@ class Simulation:
                  position: np.ndarray | None = None, velocity: np.ndarray | None = None):
         self.cfg = cfg
         self.device = device
-        self._unconverged_seen = 0  # capped pressure solves already said (_check_pressure_solves)
         self.plan = plan_run(cfg, duration)
         self.scene = build_scene(cfg, device=device, dt=self.plan.dt)
         self.model = self.scene.model
@@ -515,8 +500,7 @@ class Simulation:
         self.stepper.take_max_overlap()
         drive = self.scene.control
         self._set_drive(drive.drum_angular_velocity, drive.spin_up_time)
-        if self.cfg.is_liquid:
-            self.stepper.reset_liquid()  # liquid at rest around the settled bed
+        self.stepper.start_run()
         self.fill_info = FillInfo(settled=settled, settle_time=elapsed, rms_speed=rms, seed=f.seed)
         return self.fill_info
 
@@ -531,21 +515,13 @@ class Simulation:
         if readout is None:
             readout = self.readout.read(recorded=False)
         status = DEMStepper.status_from_flags(readout["status_flags"])
-        liquid = None
-        if self.cfg.is_liquid:
-            from warp_tumbler.fluid import StabilityReport
-
-            liquid = StabilityReport.from_host(readout["stability_record"])
-        liquid_nonfinite, liquid_violations = (liquid.nonfinite_checks, liquid.violations) if liquid else (0, 0)
-        nonfinite = []
-        if liquid_nonfinite:
-            nonfinite.append(self._locate_nonfinite_liquid())
+        nonfinite = self.stepper.nonfinite_locations(readout)
         if status["nonfinite"]:
             nonfinite.append(self._locate_nonfinite_sphere(readout))
         if nonfinite:
             raise SimulationError(f"non-finite values while {during}: {'; '.join(nonfinite)}. The step is unstable: "
                                   "raise [contact] steps_per_contact_time or lower the stiffness"
-                                  + (", or lower [liquid] time_step" if self.cfg.is_liquid else ""))
+                                  + self.stepper.unstable_step_advice)
         if status["runaway"]:
             # the running stepper's peaks as read with the flags; another's (settling) do not change
             peaks = [readout["peak_speed"]] + [s.peak_speed.numpy() for s in self._dem_steppers
@@ -570,45 +546,7 @@ class Simulation:
             i = int(outside[0])
             raise SimulationError(f"{outside.size} sphere(s) left the drum while {during}, the first sphere {i} at "
                                   f"{_point(readout['position'][i])} m")
-        if self.cfg.is_liquid and "pressure_counters" in readout:
-            self._check_pressure_solves(during, readout)
-        if liquid_violations:
-            from warp_tumbler.fluid import FluidStabilityError
-
-            try:
-                self.stepper.solver.raise_if_unstable()
-            except FluidStabilityError as e:
-                # the sticky worst dt/limit (of the report that tripped) says how much shorter the step had to be
-                worst = e.report.worst_ratio
-                hint, shorter = "", None
-                if math.isfinite(worst) and worst > 1.0:
-                    # the stepper's step: a live one's is no longer the plan's first
-                    shorter = LIQUID_STEP_SAFETY * self.stepper.fluid_dt / worst
-                    hint = (f" to {shorter:.3g} s or less ({LIQUID_STEP_SAFETY} of "
-                            f"the step the worst check allowed; the flow may grow faster still)")
-                raise SimulationError(f"while {during}: {e}; lower [liquid] time_step{hint}",
-                                      fluid_time_step=shorter) from None
-
-    def _check_pressure_solves(self, during: str, readout: dict):
-        """[liquid] pressure_unconverged: solves that stopped at the iteration cap since the last check
-        stop the run or are said on stderr (the counter is sticky on the device; the run file keeps it
-        per snapshot)."""
-        from warp_tumbler.fluid import PressureSolveStats
-
-        stats = PressureSolveStats.from_host(readout["pressure_scalars"], readout["pressure_counters"])
-        new = stats.unconverged_solves - self._unconverged_seen
-        if new <= 0:
-            return
-        self._unconverged_seen = stats.unconverged_solves
-        liquid = self.cfg.liquid
-        message = (f"{new} pressure solve(s) stopped at [liquid] pressure_max_iterations = "
-                   f"{liquid.pressure_max_iterations} above pressure_tolerance = {liquid.pressure_tolerance:g} while "
-                   f"{during} ({stats.unconverged_solves} in all; the last ended at a relative residual of "
-                   f"{stats.relative_residual:.3g})")
-        if liquid.pressure_unconverged == "stop":
-            raise SimulationError(message + "; raise pressure_max_iterations or lower the fluid step "
-                                  "([liquid] pressure_unconverged = \"stop\")")
-        print("warning: " + message, file=sys.stderr, flush=True)
+        self.stepper.check_limits(readout, during)
 
     def _locate_nonfinite_sphere(self, readout: dict) -> str:
         arrays = {name: readout[name] for name in ("position", "velocity", "angular_velocity")}
@@ -619,27 +557,6 @@ class Simulation:
         i = int(spheres[0])
         fields = ", ".join(f"{name} {_point(arrays[name][i])}" for name in arrays if bad[name][i])
         return f"{spheres.size} sphere(s), the first sphere {i}: {fields}"
-
-    def _locate_nonfinite_liquid(self) -> str:
-        grid = self.stepper.grid
-        h, origin = grid.spacing, np.asarray(grid.origin)
-        for state in self.stepper.fluid_states:
-            fields = {f"velocity_{a}": c for a, c in zip("xyz", state.velocity.components)}
-            fields.update(density=state.density, viscosity=state.viscosity, pressure=state.pressure)
-            for name, array in fields.items():
-                values = array.numpy()
-                bad = np.argwhere(~np.isfinite(values))
-                if bad.size:
-                    index = bad[0]
-                    # a face sits on the lower cell boundary along its own axis, at centres along the others
-                    offset = np.full(3, 0.5)
-                    if name.startswith("velocity"):
-                        offset["xyz".index(name[-1])] = 0.0
-                    where = origin + h * (index + offset)
-                    kind = "face" if name.startswith("velocity") else "cell"
-                    return (f"{len(bad)} value(s) of liquid {name}, the first at {kind} "
-                            f"{tuple(int(c) for c in index)}, at {_point(where)} m")
-        return "the liquid (flagged by a step, not in the current fields)"
 
     def _outside_drum(self, x: np.ndarray) -> np.ndarray:
         """Indices of spheres whose centre is outside the drum (they can only get there through a wall),
@@ -668,15 +585,8 @@ class Simulation:
             "angular_velocity": readout["angular_velocity"],
             "contact_count": int(readout["contact_total"][0]),
             "max_overlap": float(readout["max_overlap"].max(initial=0.0)),
+            **self.stepper.snapshot_values(readout),
         }
-        if self.cfg.is_liquid:
-            from warp_tumbler.fluid import PressureSolveStats, StabilityReport
-
-            stats = PressureSolveStats.from_host(readout["pressure_scalars"], readout["pressure_counters"])
-            snapshot.update(liquid_velocity_midplane=readout["midplane"], pressure_iterations=stats.iterations,
-                            pressure_residual=stats.relative_residual,
-                            pressure_unconverged_solves=stats.unconverged_solves,
-                            fluid_worst_step_ratio=StabilityReport.from_host(readout["stability_record"]).worst_ratio)
         if self.step_control is not None:
             point = int(readout["step_counter"][0]) // self.plan.substeps_per_snapshot
             snapshot.update(fluid_time_step=self.step_control.fluid_time_step(point),
@@ -687,12 +597,7 @@ class Simulation:
         """name -> device array of everything a later step reads (DEM state and, in liquid, the
         liquid's): the full-state checkpoint (docs/FORMAT.md /checkpoint). With it a resumed run
         repeats the uninterrupted one bit for bit on the same device."""
-        arrays = {f"dem/{name}": getattr(self.state, name) for name in self.state.CHECKPOINT_FIELDS}
-        # the pending list rebuild and the overlap record since the last snapshot also carry over
-        arrays["dem/rebuild_flag"] = self.state.rebuild_flag
-        arrays["dem/max_overlap"] = self.state.max_overlap
-        if self.cfg.is_liquid:
-            arrays.update({f"liquid/{name}": array for name, array in self.stepper.checkpoint_arrays().items()})
+        arrays = self.stepper.checkpoint_arrays()
         if self.step_control is not None:
             arrays["step_control/record"] = self.step_control.record
         return arrays
@@ -731,13 +636,10 @@ class Simulation:
         if retimed:
             per_slot = self.plan.substeps_per_block * self.plan.blocks_per_snapshot
             self.state.step_counter.assign(np.array([self.snapshot_index * per_slot], dtype=np.int64))
-            if self.cfg.is_liquid:
-                self.stepper.fluid.has_tendency.zero_()
+        self.stepper.restored(retimed=retimed)
         self._slot_done = True
         if self.step_control is not None:
             self.step_control.load(self.step_control.record.numpy())
-        if self.cfg.is_liquid:  # the solves the earlier run already counted (and said)
-            self._unconverged_seen = self.stepper.pressure_stats().unconverged_solves
         self.wall_time_offset = float(progress["wall_time"])
         self.fill_info = fill_info
 
@@ -745,85 +647,86 @@ class Simulation:
         """name -> (per-snapshot shape, dtype[, attrs]) of the growing datasets (output.snapshot_fields)."""
         from warp_tumbler.output import snapshot_fields
 
-        midplane = None
-        if self.cfg.is_liquid:
-            nx, ny, _ = self.stepper.grid.shape
-            midplane = (ny, nx, self.stepper.midplane_origin(), self.stepper.grid.spacing)
-        return snapshot_fields(self.model.particle_count, liquid_midplane=midplane, live_step=self.step_control is not None)
+        return snapshot_fields(self.model.particle_count, liquid_midplane=self.stepper.midplane_geometry(),
+                               live_step=self.step_control is not None)
 
     def is_checkpoint_slot(self, k: int) -> bool:
         return k == self.plan.last_snapshot or (k > 0 and k % self.plan.checkpoint_every == 0)
 
     def run(self, on_snapshot=None, progress=None, on_checkpoint=None, overlap_writes: bool = False,
-            async_readout: bool = True):
+            async_readout: bool = True, callbacks=()):
         """Advance slot by slot to the last planned snapshot, from t = 0 after `settle` or from a
-        restored checkpoint. At each slot the flags are checked, then on_snapshot(dict) is called
-        if the slot is recorded and on_checkpoint(progress_record) if it is a checkpoint slot.
+        restored checkpoint: at each slot read it out, check its flags, then call the callbacks
+        due there (callbacks.py), then launch the next interval.
 
-        overlap_writes: call on_snapshot only after the next slot is launched, so that on CUDA the
-        write overlaps the device's work; the callback must then use the dict alone (the device
-        has moved on), as `warp-tumbler simulate`'s writer does.
-        async_readout (with overlap_writes): the slot's read-out (SlotReadout: flags, sphere state,
-        monitors) is enqueued on the device's stream, the next slot is launched, and only then does
-        the host wait for the copies, check the flags, build the snapshot and hand it over: on CUDA
-        the device does not idle while the host reads. A tripped slot is still never handed over
-        (its flags travel with its copies and are checked first); the device has then run one slot
-        further, which the error's location search of the liquid sees. Checkpoint slots (which read
-        the full state) and the last slot wait before launching. False: every slot waits before
-        the next is launched (the synchronous read-out; `warp-tumbler simulate --readout sync`)."""
-        plan = self.plan
+        on_snapshot / on_checkpoint / progress: shorthands for OnSnapshot (reading the device at
+        its slot unless overlap_writes), Checkpointer and ProgressReport, appended to `callbacks`
+        in that order. A slot where no callback reads the device is not waited for: its next
+        interval is launched before the slot's callbacks run, so on CUDA the device does not idle
+        while the host writes. With async_readout the launch comes even before the host waits for
+        the slot's read-out (SlotReadout: flags, sphere state, monitors), so the device also runs
+        while the copies land; a tripped slot is still never handed over (its flags travel with
+        its copies and are checked first), and the device has then run one slot further, which the
+        error's location search of the liquid sees. Checkpoint slots (which read the full state)
+        and the last slot are waited for. async_readout=False is `warp-tumbler simulate
+        --readout sync`."""
+        from warp_tumbler.callbacks import Checkpointer, OnSnapshot, ProgressReport
+
+        callbacks = list(callbacks)
+        if on_snapshot is not None:
+            callbacks.append(OnSnapshot(on_snapshot, reads_device=not overlap_writes))
+        if on_checkpoint is not None:
+            callbacks.append(Checkpointer(on_checkpoint))
+        if progress is not None:
+            callbacks.append(ProgressReport(progress))
         start = wallclock.perf_counter()
         while True:
             k = self.snapshot_index
-            last = k >= plan.last_snapshot
-            slot = None  # (recorded, checkpoint) of this slot, its read-out enqueued and not yet waited for
-            if not self._slot_done:
-                slot = (k >= plan.first_snapshot and on_snapshot is not None,
-                        on_checkpoint is not None and self.is_checkpoint_slot(k))
-                self.readout.enqueue(recorded=slot[0])
-            wait_after_launch = slot is not None and overlap_writes and async_readout and not last and not slot[1]
-            pending = None  # this slot's snapshot, handed to on_snapshot once the next slot is launched
-            if slot is not None and not wait_after_launch:
+            slot = self._slot(k, callbacks)
+            if self._slot_done:  # a restored or redone slot: read and handed over already
+                due = [c for c in callbacks if c.schedule == "every"]
+                launched = False
+            else:
+                due = [c for c in callbacks if c.due(slot)]
+                launched = not slot.last and not any(c.reads_device for c in due)
+                self.readout.enqueue(recorded=slot.recorded)
+                if launched and async_readout:
+                    self._launch_interval(k)  # the device runs the next interval while the host reads this slot
                 try:
-                    pending = self._finish_slot(start, k, *slot, on_snapshot=on_snapshot, on_checkpoint=on_checkpoint)
+                    slot = self._read_slot(slot, start)
                 except _IntervalRejected as rejected:
                     self._redo_interval(k, rejected)
                     continue
-                self._slot_done = True
-            if progress is not None:
-                progress.running(k * plan.snapshot_interval, plan.last_snapshot * plan.snapshot_interval)
-            if pending is not None and (not overlap_writes or last):
-                on_snapshot(pending)
-                pending = None
-            if last:
+                if launched and not async_readout:
+                    self._launch_interval(k)
+                if not launched:
+                    self._slot_done = True
+            for callback in due:
+                callback(self, slot)
+            if slot.last:
                 break
-            # launches only: on CUDA the device runs the next slot while the host writes this one
-            # (the snapshot holds host copies; on the CPU the launches run before returning)
-            self._advance_interval(k)
-            self.substeps_done += plan.substeps_per_snapshot
-            self.snapshot_index = k + 1
-            self._slot_done = False
-            if wait_after_launch:
-                # slot k's read-out, while the device runs slot k + 1. A flag of slot k raised here
-                # stops the run with the device a slot further, which is fine: nothing of slot k is
-                # handed over, the last checkpoint (a synchronous slot with clear flags) stands
-                try:
-                    pending = self._finish_slot(start, k, *slot, on_snapshot=on_snapshot,
-                                                on_checkpoint=on_checkpoint)
-                except _IntervalRejected as rejected:
-                    self._redo_interval(k, rejected)
-                    continue
-            if pending is not None:
-                on_snapshot(pending)
+            if not launched:
+                self._launch_interval(k)
         wp.synchronize_device(self.device)
 
-    def _finish_slot(self, start: float, point: int, recorded: bool, checkpoint: bool, *, on_snapshot,
-                     on_checkpoint) -> dict | None:
-        """Wait for the enqueued read-out of slot `point`, check its flags (SimulationError: nothing of
-        the slot is handed over; _IntervalRejected: the interval to it is to be redone) and build its
-        snapshot. A checkpoint slot (the device still at it) hands its snapshot over and writes its
-        checkpoint here; otherwise the snapshot is returned for on_snapshot (None when the slot is
-        not recorded)."""
+    def _slot(self, k: int, callbacks) -> Slot:
+        plan = self.plan
+        return Slot(index=k, time=k * plan.snapshot_interval, end_time=plan.last_snapshot * plan.snapshot_interval,
+                    recorded=k >= plan.first_snapshot and any(c.schedule == "recorded" for c in callbacks),
+                    checkpoint=self.is_checkpoint_slot(k) and any(c.schedule == "checkpoint" for c in callbacks),
+                    last=k >= plan.last_snapshot)
+
+    def _launch_interval(self, k: int):
+        """Launch the interval from slot k to k + 1 (launches only)."""
+        self._advance_interval(k)
+        self.substeps_done += self.plan.substeps_per_snapshot
+        self.snapshot_index = k + 1
+        self._slot_done = False
+
+    def _read_slot(self, slot: Slot, start: float) -> Slot:
+        """Wait for the enqueued read-out of `slot`, check its flags (SimulationError: nothing of the
+        slot is handed over; _IntervalRejected: the interval to it is to be redone) and build its
+        snapshot if it is recorded."""
         readout = self.readout.wait()
         wall = self.wall_time_offset + wallclock.perf_counter() - start
         try:
@@ -833,18 +736,12 @@ class Simulation:
                 raise
             raise _IntervalRejected(e, self._peak_rate(readout)) from None
         if self.step_control is not None:
-            self.step_control.accept(point, self._peak_rate(readout))
+            self.step_control.accept(slot.index, self._peak_rate(readout))
         snapshot = None
-        if recorded:
+        if slot.recorded:
             snapshot = self.snapshot_from(readout)
             snapshot["wall_time"] = wall
-        if checkpoint:
-            # a checkpoint reads the device state of this slot and follows its snapshot
-            if snapshot is not None:
-                on_snapshot(snapshot)
-                snapshot = None
-            on_checkpoint(self.progress_record(wall))
-        return snapshot
+        return slot.read(readout=readout, snapshot=snapshot, wall_time=wall)
 
     # -- live step control -------------------------------------------------------------------------
 
@@ -913,10 +810,9 @@ class Simulation:
                 "skin": m.skin,
                 **self.start_record,
                 **({"max_fluid_dt": plan.max_substeps_per_fluid_step * plan.dt} if plan.live else {}),
-                **({"fluid_dt": plan.fluid_dt, "substeps_per_fluid_step": plan.substeps_per_fluid_step,
-                    "liquid_density": cfg.liquid.density, "liquid_viscosity": cfg.liquid.dynamic_viscosity,
-                    "grid_shape": np.asarray(self.stepper.grid.shape), "grid_spacing": self.stepper.grid.spacing,
-                    "grid_origin": np.asarray(self.stepper.grid.origin)} if cfg.is_liquid else {}),
+                **({"fluid_dt": plan.fluid_dt, "substeps_per_fluid_step": plan.substeps_per_fluid_step}
+                   if plan.fluid_dt is not None else {}),
+                **self.stepper.metadata(),
             },
             "resolved": config_to_dict(cfg),
         }

@@ -22,6 +22,9 @@ import math
 import numpy as np
 import warp as wp
 
+# a fluid step lowered by adapt_time_step (or suggested after a stop on the limits) is this share
+# of the smallest limit: the CFL and advection limits are taken at the drum's speed, which avalanches exceed
+LIQUID_STEP_SAFETY = 0.8
 # the step grows at most this much per interval (or to the next step that one block fewer per
 # interval gives): the limits it follows are two intervals old, and an avalanche speeds up over several
 GROWTH = 1.25

@@ -90,7 +90,58 @@ class GraphStepper:
                 self.record_block()
 
 
-class DEMStepper(GraphStepper):
+class Stepper(GraphStepper):
+    """What Simulation runs, whatever the scene: DEMStepper (dry) and coupling.LiquidStepper.
+
+    Besides advance / block_time / time: `dem`, the DEM stepper whose flags, peak speeds, contact
+    count and overlap record a slot reads; the arrays a slot reads and a checkpoint holds; the
+    fields a snapshot and /scene add; and the checks of what the scene adds to the DEM. The
+    defaults here are a dry scene's (nothing added).
+    """
+
+    dem: DEMStepper
+    unstable_step_advice = ""
+    """What the message of a non-finite state adds to the DEM's advice."""
+
+    def readout_arrays(self) -> tuple[dict, dict]:
+        """(every slot, recorded slots only): name -> device array a slot copies to the host,
+        besides the DEM state."""
+        return {}, {}
+
+    def enqueue_recorded_readout(self):
+        """Launch what fills the recorded-only read-out arrays (on the stream, before their copy)."""
+
+    def checkpoint_arrays(self) -> dict:
+        """name -> device array of everything a later step reads ("dem/..." and the scene's own)."""
+        return self.dem.state_arrays()
+
+    def midplane_geometry(self) -> tuple | None:
+        """(ny, nx, origin, spacing) of the liquid's mid-plane snapshots (output.snapshot_fields)."""
+        return None
+
+    def snapshot_values(self, readout: dict) -> dict:
+        """The snapshot fields this stepper adds, from a recorded slot's read-out."""
+        return {}
+
+    def metadata(self) -> dict:
+        """/scene attributes this stepper adds."""
+        return {}
+
+    def nonfinite_locations(self, readout: dict) -> list[str]:
+        """Where the state the scene adds to the DEM is non-finite, if a slot's flags say so."""
+        return []
+
+    def check_limits(self, readout: dict, during: str):
+        """Raise SimulationError if a limit of what the scene adds was passed (after the DEM's checks)."""
+
+    def start_run(self):
+        """After the fill has settled, before t = 0."""
+
+    def restored(self, *, retimed: bool):
+        """After a checkpoint was put back; retimed: under another fluid step."""
+
+
+class DEMStepper(Stepper):
     """Advances a State by blocks of DEM substeps (contact forces, walls, gravity, integration)."""
 
     def __init__(self, model: Model, state: State, *, substeps: int, use_graph: bool = True,
@@ -174,6 +225,18 @@ class DEMStepper(GraphStepper):
     @property
     def block_time(self) -> float:
         return self.substeps * self.model.dt
+
+    @property
+    def dem(self) -> DEMStepper:
+        return self
+
+    def state_arrays(self) -> dict:
+        """The DEM's share of a checkpoint: the State's fields, the pending list rebuild and the
+        overlap record since the last snapshot (both carry over)."""
+        arrays = {f"dem/{name}": getattr(self.state, name) for name in self.state.CHECKPOINT_FIELDS}
+        arrays["dem/rebuild_flag"] = self.state.rebuild_flag
+        arrays["dem/max_overlap"] = self.state.max_overlap
+        return arrays
 
     # -- read-outs (outside the step loop) -----------------------------------------------------
 
