@@ -16,18 +16,14 @@ consecutive addresses (coalesced on the GPU):
   in floating point too, so Newton's third law holds to the last bit without atomics).
 - wall_spring (3, N) vec3: slot 0 the cylinder, 1 the plate z = 0, 2 the plate z = W.
 
-Positions are float64 (vec3d), everything else float32: at 1e-5 s steps a sphere creeping at
-1e-4 m/s moves 1e-9 m per step, below half a float32 ulp at 0.09 m from the axis, so float32
-positions would freeze slow creep and put rounding noise of ~1e-4 into every collision's energy.
-Overlaps and normals are formed in float64 from the centres, then carried in float32.
+Positions are float64 (vec3d), everything else float32: a sphere creeping at 1e-4 m/s moves
+1e-9 m per 1e-5 s step, below half a float32 ulp at 0.09 m from the axis. Overlaps and normals are
+formed in float64 from the centres, then carried in float32.
 
-Each substep is one kernel: sphere i gathers its contact forces, integrates itself, and writes
-its new state into the other half of a pair of ping-pong buffers, so no thread reads a position
-another thread is writing. Two launch layouts of one kernel source (make_dem_substep;
-warp_tumbler.stepper.contact_lanes picks): one thread per sphere (the CPU, large drums), and a
-block of up to MAX_CONTACT_LANES threads per sphere, one contact each, summed by a block reduction
-(small and mid-sized drums on a GPU: a few hundred spheres cannot fill the card, and one thread's
-walk over its ~10 contacts is a long dependent chain; docs/BENCHMARKS.md).
+Each substep is one kernel: sphere i gathers its contact forces, integrates itself, and writes its
+new state into the other half of a pair of ping-pong buffers. One kernel source, two launch layouts
+(make_dem_substep; warp_tumbler.stepper.contact_lanes picks): one thread per sphere, or a block of
+up to MAX_CONTACT_LANES threads per sphere, one contact each, summed by a block reduction.
 """
 
 import warp as wp

@@ -15,33 +15,24 @@ w, z-face (ccf)        (nx, ny, nz+1)               origin + h (i+1/2, j+1/2, k 
 (d, t) edge            (no array: computed)         face position of d, moved to t-face
 =====================  ===========================  ===================================
 
-Location codes follow Oceananigans: c = cell centre, f = face, one letter per axis, so ``fcc`` is
-an x-face. The operators below are generic in the axis: ``interp_face(a, n, axis, q)`` is
-``interp_x_fcc`` / ``interp_y_cfc`` / ``interp_z_ccf`` for axis 0 / 1 / 2, ``grad_face`` is
-``ddx_fcc`` / ``ddy_cfc`` / ``ddz_ccf``, ``interp_edge`` is the cell-to-edge mean (``ffc``, ``fcf``,
-``cff``), and ``div_ccc`` is the divergence of the face velocity. One generic momentum kernel,
-launched once per component, serves u, v and w, so each piece of physics is written once.
+Location codes follow Oceananigans: c = cell centre, f = face, one letter per axis (``fcc`` is an
+x-face). The operators below are generic in the axis (``interp_face`` is ``interp_x_fcc`` /
+``interp_y_cfc`` / ``interp_z_ccf``, ``grad_face`` is ``ddx_fcc`` / ..., ``interp_edge`` the
+cell-to-edge mean, ``div_ccc`` the divergence), and each per-component kernel is built once per axis
+(PER_AXIS), so each piece of physics is written once.
 
-Walls. All six box faces are walls. Normal velocity: the first and last face of each component
-along its own axis (``u[0]``, ``u[nx]``, ...) lie on the walls; they stay 0 and are never updated.
-Tangential velocity: no slip. A stencil that reaches one cell past a wall (index -1 or n along an
-axis transverse to the component) gets the ghost ``2 U_wall - u_inside``, so the linear
-interpolant equals the wall velocity on the wall. Only the end plates z = z0 and z = z0 + nz h
-move: rigid rotation about the z axis through x = y = 0 (the drum axis), U_wall = Omega e_z x r,
-with Omega = ``wall_omega[0]`` at z = z0 and ``wall_omega[1]`` at the top plate [rad/s], read
-from a device array so a captured graph sees spin-up. The x and y walls are at rest. Cell fields
-(rho, mu) are read with indices clamped into the box (zero-gradient extension at walls).
+Walls. All six box faces are walls. The first and last face of each component along its own axis
+lie on the walls and stay 0. Tangentially no slip: a stencil one cell past a wall gets the ghost
+``2 U_wall - u_inside``. Only the end plates z = z0 and z = z0 + nz h move, rigidly about the drum
+axis (x = y = 0) at Omega = ``wall_omega[0]`` / ``wall_omega[1]`` [rad/s], a device array so a
+captured graph sees spin-up. Cell fields (rho, mu) are read clamped into the box. The pressure is
+homogeneous Neumann at every wall (``beta = 0`` on wall faces, see pressure.py).
 
-Pressure. Homogeneous Neumann at every wall, consistent with the fixed normal velocity: the
-pressure solver's face coefficient ``beta = 1/rho_face`` is 0 on wall faces (see pressure.py).
-
-Momentum (eqs. 12, 16-19 of the source, conservative form). For the d-component on face q:
-    G_d = div(-rho u u_d + mu (grad u_d + d_d u)) + rho_face g_d          (flux form)
-    rho_face^{n+1} u~ = rho_face^n u^n + dt (G* - d_d p^n + f_extra),
-with G* = G^n (forward Euler) or 3/2 G^n - 1/2 G^{n-1} (AB2). The d-momentum control volume is
-centred on face q; its two d-sides are the cell centres q - e_d and q (normal stress and flux),
-and its t-sides (t != d) are (d, t) edges (shear stress and cross flux). Central differences
-throughout; rho and mu at edges are the mean of the four cells around the edge.
+Momentum (conservative flux form; docs/METHOD.md section 3 has the scheme). For the d-component on
+face q, G_d = div(-rho u u_d + mu (grad u_d + d_d u)) + rho_face g_d, and a stage of fluid.STAGES is
+rho^{k+1} u~ = rho^k u^k + dt (a G^k + b G^{k-1} - c d_d p^k), rho at the face. The d-momentum control
+volume is centred on face q: its d-sides are the cell centres q - e_d and q, its t-sides (t != d)
+the (d, t) edges, where rho and mu are the mean of the four cells around the edge.
 """
 
 from typing import Any
@@ -236,8 +227,8 @@ def momentum_tendency(
 # (make_*(component); the module-level name is the tuple of the three, indexed by the axis) with
 # the axis a compile-time constant (wp.static). The generic operators above branch on the axis and
 # index vectors by it; with a run-time axis every thread carries those branches, and a vector
-# indexed by a run-time value lives in local memory. The same operations, so the same bits (the
-# predictor: 5.8x faster on the CPU here, session 10).
+# indexed by a run-time value lives in local memory. The same operations, so the same bits, and
+# faster (docs/BENCHMARKS.md, coupled liquid tumbler: per-axis kernels).
 
 
 def make_advance_momentum(component: int):
@@ -393,7 +384,7 @@ def stability_extrema(stride: int, n: wp.vec3i, u: Array3, v: Array3, w: Array3,
     With `weighted`, each face's u^2 counts with its liquid share 1 - alpha (forced_*: alpha per
     face): inside a sphere or the drum's body the forcing resets the velocity to rigid motion every
     step, so no mode grows there (docs/notes/advection_limit.md: solid cells moving 10 times past
-    their own limit stayed bounded), and a bead's nu, 2.7 times below the oil's, no longer sets the
+    their own limit stayed bounded), and a bead's nu, 2.7 times below the oil's, does not set the
     oil drum's step. Unweighted pass any arrays as forced_* (they are not read)."""
     block, lane = wp.tid()
     nonfinite = float(0.0)

@@ -1,23 +1,14 @@
 """Geometric multigrid V-cycle for the pressure operator of pressure.py, used as a CG preconditioner.
 
-Hierarchy. Cell-centred coarsening: coarse cell I covers fine cells 2I and 2I+1 along each axis;
-a fine dimension n gives ceil(n/2) coarse cells (an odd n leaves the last coarse cell half
-outside the box: the missing fine cells count as solid, beta = 0). Every level uses the same
-operator A_l x = sum_f beta^l_f (x_c - x_nb), with face coefficients coarsened from the density:
+Hierarchy: cell-centred coarsening (coarse cell I covers fine cells 2I and 2I+1 per axis, a fine
+dimension n gives ceil(n/2)); every level has the operator of pressure.py with face coefficients
 
-    beta^{l+1}_F = (1/4) * mean of the four fine beta_f on coarse face F
-                 = (1/16) * sum of the fine beta_f on F (missing fine faces count 0),
+    beta^{l+1}_F = (1/16) * sum of the fine beta_f on coarse face F (missing fine faces count 0),
 
-the mean being the coarse face's 1/rho and 1/4 = (h_l / h_{l+1})^2 the scaling that keeps every
-level an approximation of the same h_0^2 div(beta grad) (so no level factors elsewhere).
-
-Transfers. P: cell-centred trilinear interpolation (weights 3/4, 1/4 per axis; the coarse value
-is mirrored at walls, so P reproduces constants); R = P^T / 8 (full weighting). With R a multiple
-of P^T, and the smoother applied in reverse order after the coarse correction (red-black
-Gauss-Seidel: red then black before, black then red after; the coarsest level does an odd,
-palindromic red-black-...-red sequence, in one thread), the V-cycle is a symmetric operator: a
-valid CG preconditioner. Every level solves for a correction from zero, so the first red sweep is fused
-with zeroing ("from_zero").
+so no level factors appear elsewhere. Transfers: P cell-centred trilinear (3/4, 1/4 per axis,
+mirrored at walls), R = P^T / 8. Red-black Gauss-Seidel before the coarse correction and in reverse
+order after it, and a palindromic sequence on the coarsest level, make the V-cycle symmetric: a
+valid CG preconditioner. docs/METHOD.md section 3 has the derivation.
 
 Two launch layouts of the same V-cycle (PressureOptions.multigrid_layout; docs/BENCHMARKS.md, liquid
 solver, for the node and byte counts):
@@ -26,14 +17,8 @@ solver, for the node and byte counts):
   one-thread coarsest solve (7 graph nodes per level with V(1,1)).
 - "shared": the separate kernels above the block, and the coarse end as one block whose level data
   (the three beta, b, x and r of every level) live in shared memory for the whole block V-cycle
-  (``shared_coarse_vcycle``): the coefficients and the top level's b are loaded once
-  per call, the top level's x is written back at the end, and in between a pass is a few
-  shared-memory accesses per cell and a barrier. The block runs the separate kernels' passes on the
-  same cell functions, so on the CPU both layouts give the same bits.
-
-A third layout, "fused" (sessions 2-9: on-the-fly b / diag and prolongation inside the sweeps, and
-the coarse end as one block in global memory), was slower than "separate" on the H100 and H200
-(docs/BENCHMARKS.md, runs 3 and 4) and was removed in session 10.
+  (``shared_coarse_vcycle``). The block runs the separate kernels' passes on the same cell
+  functions, so on the CPU both layouts give the same bits.
 """
 
 import math
@@ -89,8 +74,8 @@ def coarsen_coefficients(
 
 
 # Every cell function below indexes flat (C-order) arrays through pressure.Stencil: one base index
-# and constant offsets (docs/BENCHMARKS.md, session 10: 2x faster sweeps and 2.2-2.6x faster restriction
-# on the H100 than 3D indexing, the same bits). A smoothing or residual kernel runs one thread per
+# and constant offsets: the same bits as 3D indexing, and faster (docs/BENCHMARKS.md, liquid
+# solver). A smoothing or residual kernel runs one thread per
 # pair of cells k = 2 kh, 2 kh + 1 of a column, one of each colour: a half sweep updates only its
 # own colour's cell of the pair (``colour_cell``).
 
@@ -164,7 +149,7 @@ def residual_pair(n: wp.vec3i, beta_x: Flat, beta_y: Flat, beta_z: Flat, b: Flat
     """r = b - A x at one pair, for x just out of a black half sweep: the red cell's residual in
     full, the black cell's 0. A black cell was just solved exactly from its (red) neighbours, so its
     residual is 0 in exact arithmetic (float32 round-off otherwise): writing 0 keeps the V-cycle the
-    same linear operator and halves the pass (11.8 to 7.5 us on the seed grid, H100). A cell without
+    same linear operator and halves the pass. A cell without
     open faces would keep b there; the hierarchy has none (the coarsest level is 2 x 2 x 1)."""
     c = colour_cell(pair, n, 0)
     if c[3] < n[2]:
@@ -223,7 +208,7 @@ def restriction_weights(coarse: int, fine_count: int, coarse_count: int) -> wp.v
 def restriction(r_fine: Flat, fine_shape: wp.vec3i, mean: float, coarse_shape: wp.vec3i, I: int, J: int, K: int) -> float:
     """(R (r_fine - mean)) at coarse cell (I, J, K), R = P^T / 8: a 4x4x4 gather over fine cells
     2I-1 .. 2I+2. Taps outside the array have weight 0 and read a clamped (finite) cell, so the loop
-    has no branch (2.2-2.6x faster on the H100 than skipping them, the same bits)."""
+    has no branch (the same bits as skipping them, and faster: docs/BENCHMARKS.md, liquid solver)."""
     wi = restriction_weights(I, fine_shape[0], coarse_shape[0])
     wj = restriction_weights(J, fine_shape[1], coarse_shape[1])
     wk = restriction_weights(K, fine_shape[2], coarse_shape[2])
@@ -293,9 +278,10 @@ def remove_mean(a: Flat):
 
 @wp.kernel
 def solve_coarsest(n: wp.vec3i, pairs: int, beta_x: Flat, beta_y: Flat, beta_z: Flat, b: Flat, x: Flat):
-    """One thread, the whole coarsest solve as one graph node (as separate launches it was
-    2 pairs + 3 nodes, and a small node costs ~2.4 us inside a graph on the H100): x = Pi G Pi b with Pi the projection off the constants and G the palindromic
-    red-black sequence red (from zero), then ``pairs`` x (black, red). Pi on both sides makes the
+    """One thread, the whole coarsest solve as one graph node (as separate launches it would be
+    2 pairs + 3 nodes, each paying a small node's latency, docs/BENCHMARKS.md, liquid solver):
+    x = Pi G Pi b with Pi the projection off the constants and G the palindromic red-black
+    sequence red (from zero), then ``pairs`` x (black, red). Pi on both sides makes the
     solve consistent, so float32 round-off in the mean of r is not amplified (the coarsest diagonal
     is 4^-L times the fine one), and keeps it symmetric."""
     remove_mean(b)
@@ -543,9 +529,8 @@ def block_copy(source: wp.uint64, destination: wp.uint64, count: int, lane: int,
 
 SHARED_BLOCK_LANES = 384
 """Default threads of the shared layout's block on CUDA. Its kernel is compiled with launch bounds
-equal to its lanes. Chosen in session 9, when ptxas (sm_90) gave the block code of then 168 registers
-and no spills at 384 lanes and spilled at 512; with session 10's flat kernels 256, 384 and 512 lanes
-cost the same to 2% on the H100 (docs/BENCHMARKS.md, liquid solver, session 10)."""
+equal to its lanes; 256, 384 and 512 lanes cost the same to 2% (docs/BENCHMARKS.md, liquid
+solver)."""
 
 
 def make_shared_coarse_vcycle(floats: int, lanes: int):

@@ -6,18 +6,12 @@ The scaled pressure equation on the cells of the MAC grid (see grid.py):
     beta_f = 1 / rho_face^{n+1} on interior faces, 0 on walls (homogeneous Neumann),
     b_c = -h^2 div(u~)_c / dt,
 
-i.e. A = -h^2 div(beta grad). A is symmetric positive semi-definite; its null space is the
-constants (pure Neumann), so b is projected onto the range (mean removed) and the solution's
-mean is removed. With phi solved, h^2 div(u)_c = -dt r_c for the corrected velocity: the
-relative residual |r|/|b| is the ratio of the divergence left to the divergence of u~.
-
-Precision. The solution phi is float64 and the operator is evaluated in float64; r, p, q, the
-preconditioner and the coefficients are float32; every dot product is accumulated in float64 (block
-sums of float64 tiles, then one float64 partial per block, see PARTIALS) and alpha, beta stay float64
-on the device. Why: the exact solution rounded to float32 already has a relative residual of ~eps N^2 /
-pi^2 |x|/|b| for smooth right-hand sides (measured 1e-6 at 16^3, 6e-6 at 32^3, ~1e-4 expected at
-the seed's 152 x 152 x 37), so a float32 phi cannot show 1e-6. r, p, q may stay float32 because
-each is only ever perturbed relative to its own size.
+A is symmetric positive semi-definite with the constants as null space, so b and phi have their
+mean removed; the relative residual |r|/|b| is the divergence left over the divergence of u~.
+phi and the operator are float64, r, p, q, the preconditioner and the coefficients float32, and
+every dot product is a float64 sum of per-block partials in a fixed order (PARTIALS). The CG is
+flexible (Polak-Ribiere, as a float32 V-cycle is symmetric only to round-off) and replaces the
+recursive residual by the true one before it stops (docs/METHOD.md section 3 gives the reasons).
 
 CG layout (one solve; all scalars live on the device, so the loop runs under wp.capture_while;
 [sum] is a sum_partials launch, see PARTIALS):
@@ -27,28 +21,9 @@ CG layout (one solve; all scalars live on the device, so the loop runs under wp.
     init_scalars   its sums; convergence flag, counters
     loop body:     [z = M r (multigrid) ; dot_rz [sum]]  update_direction  apply_operator_dot [sum]
                    update_solution [sum of r.r]  replace_residual  iterate_scalars (the other sums)
-The Jacobi preconditioner is fused: z = r / diag is formed inside
-update_direction and the next r.z inside update_solution, so Jacobi-PCG costs three full-grid
-kernels per iteration (plus the mostly idle replace_residual, two one-block sums and the one-block
-iterate_scalars).
-
-Flexible (Polak-Ribiere) CG: beta = (r_{k+1}.z_{k+1} - r_{k+1}.z_k) / (r_k.z_k). For an exactly
-symmetric fixed M it equals the usual r_{k+1}.z_{k+1} / r_k.z_k (r_{k+1}.z_k = 0), but it stays
-convergent when M is slightly non-symmetric, which a float32 V-cycle is at the 1e-7 level: with the
-usual formula MG-PCG diverged once pushed below ~1e-8 at 16^3. The extra dot is fused into
-update_solution (z_k and r_k are still at hand there). The loop also stops, flagged unconverged, on
-a breakdown (p.Ap <= 0 or a non-finite r.r). (|r|_2 itself may grow for a while: CG minimises the
-A-norm of the error, and with density ratios of 1000 the 2-norm of r can rise 100-fold early on.)
-
-Residual replacement: the recursive r drifts from b - A x by float32 round-off of the updates,
-~eps times the largest |r| seen; that is negligible for the oil case but made the true residual 13x
-the recursive one at a density ratio of 1000. So when the recursion reports convergence,
-replace_residual overwrites r with the true residual b - A x (from the float64 x) and its norm
-decides: stop, or continue from it (residual replacement, van der Vorst & Ye 2000: the recurrences
-go on with the replaced r; restarting with beta = 0 instead cost Jacobi-PCG 21 restarts and +7%
-iterations on the seed's first-step solve). It is launched every iteration and returns at once
-unless the recursive residual has converged (each thread reads that from the finished r.r), so the
-check costs one matvec per solve, not an extra iteration.
+The Jacobi preconditioner is fused: z = r / diag is formed inside update_direction and the next
+r.z inside update_solution. replace_residual returns at once unless the recursive residual has
+converged, so the true-residual check costs one matvec per solve.
 """
 
 from typing import Any
@@ -105,8 +80,8 @@ class Stencil:
     the face arrays ((nx + 1, ny, nz), (nx, ny + 1, nz), (nx, ny, nz + 1), C order). A neighbour
     across a wall is some other cell of the array (or the cell itself at the ends); it is only ever
     multiplied by that wall face's beta = 0, so any finite value gives the same result. Why flat:
-    one index and constant offsets instead of a 3D offset per access halved the half sweep's time
-    on the H100 (14.4 to 7.2 us on the seed grid, docs/BENCHMARKS.md, session 10)."""
+    one index and constant offsets instead of a 3D offset per access halve a half sweep's time
+    (docs/BENCHMARKS.md, liquid solver)."""
 
     cell: int
     west: int

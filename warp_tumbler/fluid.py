@@ -52,7 +52,7 @@ AUTO_BLOCK_CELLS = 2048
 """PressureOptions.coarse_block_cells=None: the largest level the shared layout's block takes, if it fits."""
 
 _CUDA_BLOCK = 256  # threads per block of the tiled (reducing) kernels on CUDA; the CPU runs 1
-_BLOCKS_PER_SM = 8  # 8 x 256 threads fill an H100 SM (2048 resident threads)
+_BLOCKS_PER_SM = 8  # 8 x 256 threads fill an SM of 2048 resident threads
 _CPU_BLOCKS = 4096  # on the CPU too the grid-stride loop runs (several cells per thread)
 
 
@@ -181,15 +181,15 @@ class PressureOptions:
     """Multigrid: "shared" (one kernel per half sweep, residual, restriction and prolongation on the
     larger levels, the coarse end as one block with its level data in shared memory) or "separate"
     (those kernels on every level, down to a one-thread coarsest solve); kernels/multigrid.py. The
-    same V-cycle, the same bits on the CPU. On the H100 (docs/BENCHMARKS.md, liquid solver, session
-    10) a warm seed-grid solve to 1e-6 takes 1.53 ms shared against 1.84 ms separate."""
+    same V-cycle, the same bits on the CPU; "shared" is the faster on the seed grid
+    (docs/BENCHMARKS.md, liquid solver)."""
     coarse_block_cells: int | None = None
     """Shared layout: the levels below the finest with at most this many cells run as one block of
     threads (one launch for the coarse end of the V-cycle); 0 puts only the coarsest level there.
     They must fit one block's shared memory (PressureSolver raises a ValueError naming this option
     otherwise). None: up to AUTO_BLOCK_CELLS cells, leaving out the largest of those levels until the
-    rest fit the device's block (the seed grid's 2048-cell coarse end needs 54 KiB; an H100 block
-    may have 227 KiB)."""
+    rest fit the device's block (the seed grid's 2048-cell coarse end needs 54 KiB of shared
+    memory)."""
     coarse_block_lanes: int = 0
     """Shared layout: threads of that block, at most 512 (0: 384 on CUDA, kernels/multigrid.py
     SHARED_BLOCK_LANES; 1 on the CPU, which runs the phases in order)."""

@@ -48,13 +48,10 @@ CONTACT_THREADS_BUDGET = 65536
 
 def contact_lanes(particle_count: int, device) -> int:
     """Threads per sphere in dem_substep: as many as fit (up to 16) while lanes x spheres stays
-    within CONTACT_THREADS_BUDGET, else one. Measured on an H200: 338 spheres 25.6 us per substep
-    with 1 lane and 8.4 us with 16 (one thread's walk over its ~10 contacts is a long dependent
-    chain; running all substeps between two neighbour checks in one resident block, state in global
-    or shared memory, measured 21.6-22 us: the chain, not the launches, is the cost); 100k spheres
-    27 us with 1 lane and 233 us with 16 (throughput-bound, the idle lanes cost issue slots). The
-    budget puts the switch between, near where 16 lanes' work equals one lane's latency (~8k
-    spheres); unmeasured in between. One lane is a plain launch of one thread per sphere
+    within CONTACT_THREADS_BUDGET, else one. A small bed cannot fill a GPU, and one thread's walk
+    over its ~10 contacts is a long dependent chain, so lanes pay there; in a large drum the idle
+    lanes only cost issue slots. The budget puts the switch near where 16 lanes' work equals one
+    lane's latency (docs/BENCHMARKS.md, DEM). One lane is a plain launch of one thread per sphere
     (kernels/dem.py make_dem_substep); the CPU always gets it (a CPU block is one lane anyway)."""
     if not wp.get_device(device).is_cuda:
         return 1
