@@ -10,24 +10,12 @@ volume); stagger is 1/2 on every axis except a face family's own axis (0).
 Sphere-centred kernels are launched over (sphere, local cell): each sphere owns a box of
 ``box_width``^3 entries around it (sized on the host from the largest radius, see
 ``box_width_for``) and touches nothing else. Contributions of several spheres add with atomics.
-
 Positions of spheres and markers are float64 (wp.vec3d); every offset to a grid point is formed in
 float64 and then cast, so float32 keeps ~1e-8 m resolution anywhere in the drum.
 
-Delta kernels (per axis, r in units of h; delta_h(x) = phi(x/h) phi(y/h) phi(z/h) / h^3):
-    Roma et al. 1999, 3 points:     |r| <= 1/2:        (1 + sqrt(1 - 3 r^2)) / 3
-                                    1/2 <= |r| <= 3/2: (5 - 3|r| - sqrt(1 - 3 (1 - |r|)^2)) / 6
-    Peskin 2002, 4 points (no cos): |r| <= 1:          (3 - 2|r| + sqrt(1 + 4|r| - 4 r^2)) / 8
-                                    1 <= |r| <= 2:     (5 - 2|r| - sqrt(-7 + 12|r| - 4 r^2)) / 8
-Both sum to 1 over the grid points and have zero first moment for every offset, so interpolation
-reproduces linear fields and spreading conserves force and torque.
-
-Walls (interpolation and spreading). A delta support that reaches past a box wall uses ghost faces
-mirrored into the box: a transverse ghost reads 2 U_wall - u(mirror) (the no-slip ghost of grid.py,
-extended to every layer), a normal ghost reads -u(mirror) (no penetration; the wall face itself is
-0). Spreading is the exact adjoint of the linear part: a ghost's share goes to its mirror face with
-the sign flipped. So a marker on a no-slip wall interpolates the wall velocity and spreads no net
-force, and nothing reads or writes outside the arrays.
+The delta kernels (Roma et al. 1999, Peskin 2002), their wall treatment (ghost faces mirrored into
+the box, spreading the exact adjoint of interpolation) and the tests of both: docs/COUPLING.md,
+"Delta kernels, interpolation, spreading".
 """
 
 import warp as wp

@@ -6,32 +6,9 @@ cell, per-sphere moments, the fitted rigid motion) and launches the kernels. Eve
 launches kernels on arrays allocated in a constructor: nothing is read back or allocated inside a
 step, so a whole coupled step can be captured in a graph.
 
-One coupled fluid step of the seed's coupling (docs/METHOD.md section 4; docs/COUPLING.md gives the
-reasons; the default, direct forcing, uses the same calls less the volume part: warp_tumbler/coupling.py), after the DEM
-substeps (P1) have moved the spheres to x [m] with velocities U [m/s], W [rad/s]:
-
-    ib.compute_solid_fraction(position=x, radius=r)                    # P2: alpha, faces and cells
-    ib.compute_mixture_fields(fluid_density=rho_f, particle_density=rho_p, fluid_viscosity=mu_f,
-                              density_out=next.density, viscosity_out=next.viscosity)
-    ... fluid predictor u~ (advance_momentum, no force) ...
-    f.x.zero_(); ...                                                   # volume part
-    ib.add_volume_force(velocity=u~, density=next.density, position=x, radius=r,
-                        sphere_velocity=U, sphere_angular_velocity=W, dt=dt, force=f)
-    ib.apply_force(velocity=u~, force=f, density=next.density, dt=dt)
-    ib.update_markers(markers=spheres, position=x, velocity=U, angular_velocity=W)
-    ib.interpolate(velocity=u~, markers=spheres)                        # marker part, on what is left
-    ib.compute_marker_force(markers=spheres, density=rho_f, dt=dt)
-    ib.exclude_near_surface_markers(markers=spheres)                    # only with set_near_surface_exclusion
-    g.x.zero_(); ...
-    ib.spread(markers=spheres, force=g, fluid_only=True)               # the straddling-cell rule
-    ib.apply_force(velocity=u~, force=g, density=next.density, dt=dt)
-    ... project (F3) ...
-    ib.fit_rigid_motion(velocity=u, density=next.density, position=x, radius=r)   # P3
-    # ib.rigid_velocity / ib.rigid_angular_velocity -> the spheres; blend the interior:
-    ib.add_volume_force(velocity=u, ..., sphere_velocity=ib.rigid_velocity,
-                        sphere_angular_velocity=ib.rigid_angular_velocity, dt=dt, force=f)  (f zeroed)
-    ib.apply_force(velocity=u, force=f, density=next.density, dt=dt)
-    # B: the drum's cylinder, the same marker calls with markers=drum, wall_omega=solver's array
+The order in which a coupled fluid step calls these primitives, for the default direct forcing and
+for the seed's coupling, is in warp_tumbler/coupling.py's module docstring; docs/METHOD.md section 4
+gives the method and docs/COUPLING.md the primitives and the reasons.
 """
 
 from __future__ import annotations
@@ -321,7 +298,7 @@ def box_width_for(*, max_radius: float, spacing: float, smoothing_half_width_cel
 
 
 class ImmersedBoundary:
-    """The coupling primitives on one grid and device (see the module doc for a step's order).
+    """The coupling primitives on one grid and device (warp_tumbler/coupling.py calls them in a step's order).
 
     Arrays it owns (float32 unless said):
     - ``solid_fraction``: alpha on each face family's control volumes (FaceField).
