@@ -786,22 +786,3 @@ def make_spread_component(component: int):
 
 spread_component = tuple(make_spread_component(component) for component in range(3))
 """One kernel per velocity component (make_spread_component); launch spread_component[axis]."""
-
-
-@wp.kernel
-def marker_force_per_body(
-    marker_body: wp.array(dtype=wp.int32),
-    marker_offset: wp.array(dtype=wp.vec3),
-    marker_force: wp.array(dtype=wp.vec3),
-    marker_weight: wp.array(dtype=wp.float32),
-    # outputs
-    body_force: wp.array(dtype=wp.vec3),
-    body_torque: wp.array(dtype=wp.vec3),
-):
-    """Per body: sum F_m dV_m [N] and sum offset_m x F_m dV_m [N m] (about the body centre): what
-    the markers push on the fluid (zero both before)."""
-    m = wp.tid()
-    b = marker_body[m]
-    f = marker_force[m] * marker_weight[m]
-    wp.atomic_add(body_force, b, f)
-    wp.atomic_add(body_torque, b, wp.cross(marker_offset[m], f))

@@ -1,5 +1,5 @@
 """Shared pieces of the fluid tests: a manufactured no-slip flow, exact derivatives, a float64
-reference of the pressure operator. Host-side numpy only (float64)."""
+reference of the pressure operator, the markers' force per body. Host-side numpy only."""
 
 from __future__ import annotations
 
@@ -202,3 +202,20 @@ def rotating_lid_lubrication(grid, *, omega: float, viscosity: float):
             couette = omega * X * Z / W
         out.append(couette - grad * Z * (W - Z) / (2.0 * viscosity))
     return out
+
+
+# --- what the markers push on the liquid, per body ------------------------------------------------
+
+
+def marker_force_per_body(markers) -> tuple[np.ndarray, np.ndarray]:
+    """Per body of a MarkerSet: sum_m F_m dV_m [N] and sum_m offset_m x F_m dV_m [N m] (about the
+    body centre), shapes (B, 3). float32 and summed in marker order, as a one-thread-per-marker
+    kernel with float32 atomics adds them on the CPU."""
+    body = markers.body.numpy()
+    f = markers.force.numpy() * markers.weight.numpy()[:, None]
+    torque = np.cross(markers.offset.numpy(), f)
+    body_force = np.zeros((markers.body_count, 3), dtype=np.float32)
+    body_torque = np.zeros((markers.body_count, 3), dtype=np.float32)
+    np.add.at(body_force, body, f)
+    np.add.at(body_torque, body, torque)
+    return body_force, body_torque

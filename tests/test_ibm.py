@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 import warp as wp
+from fluid_helpers import marker_force_per_body
 
 from warp_tumbler.fluid import FaceField, FluidGrid
 from warp_tumbler.kernels import ibm
@@ -211,8 +212,8 @@ def test_spreading_conserves_force_and_torque(device, delta):
     np.testing.assert_allclose(received_force, applied_force, atol=1e-5 * scale)
     np.testing.assert_allclose(received_torque, applied_torque, atol=1e-5 * scale * np.linalg.norm(grid.extent))
 
-    ib.marker_force_per_body(markers=markers)
-    np.testing.assert_allclose(markers.body_force.numpy()[0], applied_force, atol=1e-5 * scale)
+    body_force, _ = marker_force_per_body(markers)
+    np.testing.assert_allclose(body_force[0], applied_force, atol=1e-5 * scale)
 
 
 @pytest.mark.parametrize("delta", DELTAS)
@@ -503,11 +504,10 @@ def test_coupling_sequence_captures_and_replays(device):
             ib.interpolate(velocity=velocity, markers=m, wall_omega=wall_omega)
             ib.compute_marker_force(markers=m, density=919.0, dt=1e-4)
             ib.spread(markers=m, force=force, fluid_only=True)
-            ib.marker_force_per_body(markers=m)
         ib.fit_rigid_motion(velocity=velocity, density=rho, position=position, radius=radii)
 
     def snapshot():
-        return [*force.numpy(), *velocity.numpy(), rho.numpy(), markers.velocity.numpy(), drum.force.numpy(), markers.body_force.numpy(),
+        return [*force.numpy(), *velocity.numpy(), rho.numpy(), markers.velocity.numpy(), drum.force.numpy(), marker_force_per_body(markers)[0],
                 ib.moments.numpy(), ib.rigid_velocity.numpy()]
 
     sequence()

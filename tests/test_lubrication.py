@@ -15,6 +15,7 @@ import pytest
 import warp as wp
 
 from dem_helpers import DENSITY, DIAMETER, MASS, RADIUS, run_recording
+from fluid_helpers import marker_force_per_body
 from warp_tumbler.config import ConfigError, config_from_dict
 from warp_tumbler.kernels import dem
 from warp_tumbler.model import Lubrication, build_model, dem_step_limits, make_contact_law, make_state
@@ -449,15 +450,13 @@ def test_exclusion_switches_off_markers_near_walls_and_partners(device):
     ib.interpolate(velocity=FaceField.zeros(grid, device=device), markers=markers)
     ib.compute_marker_force(markers=markers, density=965.0, dt=3.0e-5)
     before = markers.force.numpy().copy()
-    ib.marker_force_per_body(markers=markers)
-    body_before = markers.body_force.numpy().copy()
+    body_before, _ = marker_force_per_body(markers)
     ib.exclude_near_surface_markers(markers=markers)  # off: nothing happens
     np.testing.assert_array_equal(markers.force.numpy(), before)
     ib.set_near_surface_exclusion(**rule)
     ib.exclude_near_surface_markers(markers=markers)
     after = markers.force.numpy()
-    ib.marker_force_per_body(markers=markers)
-    body_after = markers.body_force.numpy()
+    body_after, _ = marker_force_per_body(markers)
 
     h = grid.spacing
     body = markers.body.numpy()

@@ -135,10 +135,6 @@ class MarkerSet:
     force: wp.array
     """Forcing density F_m [N/m^3], vec3, shape (M,) (compute_marker_force); spreads as
     f(x) = sum_m F_m delta_h(x - X_m) dV_m."""
-    body_force: wp.array
-    """sum_m F_m dV_m per body [N], vec3, shape (B,) (ImmersedBoundary.marker_force_per_body)."""
-    body_torque: wp.array
-    """sum_m offset_m x F_m dV_m per body, about its centre [N m], vec3, shape (B,)."""
     markers_per_body: np.ndarray
     """Host copy: markers of each body, int, shape (B,)."""
     frame_position: wp.array | None = None
@@ -172,8 +168,6 @@ class MarkerSet:
             target_velocity=zeros3(m),
             velocity=zeros3(m),
             force=zeros3(m),
-            body_force=zeros3(body_count),
-            body_torque=zeros3(body_count),
             markers_per_body=np.bincount(body, minlength=body_count),
             **frames,
         )
@@ -571,14 +565,3 @@ class ImmersedBoundary:
                         self.solid_fraction.components[axis], force.components[axis]],
                 device=self.device,
             )
-
-    def marker_force_per_body(self, *, markers: MarkerSet) -> None:
-        """markers.body_force = sum F_m dV_m [N], markers.body_torque = sum offset x F_m dV_m [N m]."""
-        markers.body_force.zero_()
-        markers.body_torque.zero_()
-        wp.launch(
-            ibm.marker_force_per_body,
-            dim=markers.count,
-            inputs=[markers.body, markers.offset, markers.force, markers.weight, markers.body_force, markers.body_torque],
-            device=self.device,
-        )
