@@ -6,32 +6,9 @@ cell, per-sphere moments, the fitted rigid motion) and launches the kernels. Eve
 launches kernels on arrays allocated in a constructor: nothing is read back or allocated inside a
 step, so a whole coupled step can be captured in a graph.
 
-One coupled fluid step of the seed's coupling (docs/METHOD.md section 4; docs/COUPLING.md gives the
-reasons; the default, direct forcing, uses the same calls less the volume part: warp_tumbler/coupling.py), after the DEM
-substeps (P1) have moved the spheres to x [m] with velocities U [m/s], W [rad/s]:
-
-    ib.compute_solid_fraction(position=x, radius=r)                    # P2: alpha, faces and cells
-    ib.compute_mixture_fields(fluid_density=rho_f, particle_density=rho_p, fluid_viscosity=mu_f,
-                              density_out=next.density, viscosity_out=next.viscosity)
-    ... fluid predictor u~ (advance_momentum, no force) ...
-    f.x.zero_(); ...                                                   # volume part
-    ib.add_volume_force(velocity=u~, density=next.density, position=x, radius=r,
-                        sphere_velocity=U, sphere_angular_velocity=W, dt=dt, force=f)
-    ib.apply_force(velocity=u~, force=f, density=next.density, dt=dt)
-    ib.update_markers(markers=spheres, position=x, velocity=U, angular_velocity=W)
-    ib.interpolate(velocity=u~, markers=spheres)                        # marker part, on what is left
-    ib.compute_marker_force(markers=spheres, density=rho_f, dt=dt)
-    ib.exclude_near_surface_markers(markers=spheres)                    # only with set_near_surface_exclusion
-    g.x.zero_(); ...
-    ib.spread(markers=spheres, force=g, fluid_only=True)               # the straddling-cell rule
-    ib.apply_force(velocity=u~, force=g, density=next.density, dt=dt)
-    ... project (F3) ...
-    ib.fit_rigid_motion(velocity=u, density=next.density, position=x, radius=r)   # P3
-    # ib.rigid_velocity / ib.rigid_angular_velocity -> the spheres; blend the interior:
-    ib.add_volume_force(velocity=u, ..., sphere_velocity=ib.rigid_velocity,
-                        sphere_angular_velocity=ib.rigid_angular_velocity, dt=dt, force=f)  (f zeroed)
-    ib.apply_force(velocity=u, force=f, density=next.density, dt=dt)
-    # B: the drum's cylinder, the same marker calls with markers=drum, wall_omega=solver's array
+The order in which a coupled fluid step calls these primitives, for the default direct forcing and
+for the seed's coupling, is in warp_tumbler/coupling.py's module docstring; docs/METHOD.md section 4
+gives the method and docs/COUPLING.md the primitives and the reasons.
 """
 
 from __future__ import annotations
@@ -158,10 +135,6 @@ class MarkerSet:
     force: wp.array
     """Forcing density F_m [N/m^3], vec3, shape (M,) (compute_marker_force); spreads as
     f(x) = sum_m F_m delta_h(x - X_m) dV_m."""
-    body_force: wp.array
-    """sum_m F_m dV_m per body [N], vec3, shape (B,) (ImmersedBoundary.marker_force_per_body)."""
-    body_torque: wp.array
-    """sum_m offset_m x F_m dV_m per body, about its centre [N m], vec3, shape (B,)."""
     markers_per_body: np.ndarray
     """Host copy: markers of each body, int, shape (B,)."""
     frame_position: wp.array | None = None
@@ -195,8 +168,6 @@ class MarkerSet:
             target_velocity=zeros3(m),
             velocity=zeros3(m),
             force=zeros3(m),
-            body_force=zeros3(body_count),
-            body_torque=zeros3(body_count),
             markers_per_body=np.bincount(body, minlength=body_count),
             **frames,
         )
@@ -321,7 +292,7 @@ def box_width_for(*, max_radius: float, spacing: float, smoothing_half_width_cel
 
 
 class ImmersedBoundary:
-    """The coupling primitives on one grid and device (see the module doc for a step's order).
+    """The coupling primitives on one grid and device (warp_tumbler/coupling.py calls them in a step's order).
 
     Arrays it owns (float32 unless said):
     - ``solid_fraction``: alpha on each face family's control volumes (FaceField).
@@ -594,14 +565,3 @@ class ImmersedBoundary:
                         self.solid_fraction.components[axis], force.components[axis]],
                 device=self.device,
             )
-
-    def marker_force_per_body(self, *, markers: MarkerSet) -> None:
-        """markers.body_force = sum F_m dV_m [N], markers.body_torque = sum offset x F_m dV_m [N m]."""
-        markers.body_force.zero_()
-        markers.body_torque.zero_()
-        wp.launch(
-            ibm.marker_force_per_body,
-            dim=markers.count,
-            inputs=[markers.body, markers.offset, markers.force, markers.weight, markers.body_force, markers.body_torque],
-            device=self.device,
-        )
