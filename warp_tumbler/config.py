@@ -295,6 +295,11 @@ class LiquidConfig:
         return BREUGEM_MARKER_PASSES if self.direct_forcing else 1
 
 
+def liquid_default(key: str):
+    """The default of [liquid] `key`: the one default the solver's and coupling's options share."""
+    return LiquidConfig.__dataclass_fields__[key].default
+
+
 @dataclass(frozen=True, kw_only=True)
 class LubricationConfig:
     """[lubrication]: sub-grid normal lubrication between spheres and walls (liquid scenes only).

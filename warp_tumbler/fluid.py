@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from warp_tumbler.config import liquid_default
 from warp_tumbler.kernels import grid as gk
 from warp_tumbler.kernels import multigrid as mgk
 from warp_tumbler.kernels import pressure as pk
@@ -161,16 +162,16 @@ class FaceField:
 class PressureOptions:
     """How the pressure equation is solved."""
 
-    method: str = "multigrid"
+    method: str = liquid_default("pressure_method")
     """"multigrid": CG preconditioned by one geometric-multigrid V-cycle; "jacobi": Jacobi-preconditioned CG."""
-    tolerance: float = 1.0e-6
+    tolerance: float = liquid_default("pressure_tolerance")
     """Stop when |r|_2 <= tolerance |b|_2 (b with its mean removed); |r|/|b| is also the ratio of the
     divergence left after projection to the divergence of u~."""
-    max_iterations: int = 2000
+    max_iterations: int = liquid_default("pressure_max_iterations")
     """Iterations before the solve stops unconverged (counted in PressureSolveStats.unconverged_solves)."""
     warm_start: bool = True
     """Start from the last solution, scaled by its A-norm-optimal factor (never worse than a cold start)."""
-    smoothing_sweeps: int = 1
+    smoothing_sweeps: int = liquid_default("pressure_smoothing_sweeps")
     """Multigrid: red-black Gauss-Seidel sweeps before and after each coarse correction."""
     coarsest_sweeps: int = 4
     """Multigrid: red-black sweep pairs on the coarsest level (after the first red half sweep)."""
@@ -245,12 +246,12 @@ class FluidModel:
     grid: FluidGrid
     gravity: tuple[float, float, float] = (0.0, -9.81, 0.0)
     """Gravitational acceleration [m/s^2]."""
-    time_scheme: str = "euler"
+    time_scheme: str = liquid_default("time_scheme")
     """"euler": the seed's forward Euler; "ab2": second-order Adams-Bashforth for the explicit terms
     (advection, viscosity, gravity; the first step is Euler); "rk3": Wray's three-stage Runge-Kutta,
     a projection per stage, stable to a Courant number of sqrt(3) (STAGES; kernels/grid.py
     stability_limits)."""
-    cfl_number: float = 0.5
+    cfl_number: float = liquid_default("cfl_number")
     """C in the limit dt <= C h / max(|u| + |v| + |w|): a bound on the Courant number, up to
     sqrt(3) (RK3's stability limit without viscosity)."""
     pressure: PressureOptions = PressureOptions()

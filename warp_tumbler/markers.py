@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from warp_tumbler.config import liquid_default
 from warp_tumbler.fluid import FaceField, FluidGrid
 from warp_tumbler.kernels import ibm
 
@@ -49,9 +50,9 @@ _CUDA_BLOCK = 256  # threads per block of the moment reduction on CUDA; the CPU 
 class CouplingOptions:
     """How the coupling primitives discretise (fixed when ``ImmersedBoundary`` is built)."""
 
-    delta: str = "roma3"
+    delta: str = liquid_default("delta_kernel")
     """Regularised delta kernel: "roma3" or "peskin4"."""
-    solid_fraction: str = "subsample"
+    solid_fraction: str = liquid_default("solid_fraction")
     """alpha of a cube: "subsample" (samples_per_axis^3 points of a smoothed indicator; default, see
     docs/COUPLING.md for the measured accuracy) or "corner" (Kempe & Froehlich 2012, 8 corners)."""
     samples_per_axis: int = 2
