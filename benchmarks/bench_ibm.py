@@ -1,4 +1,4 @@
-"""Coupling-primitive benchmarks (kernels/ibm.py via warp_tumbler.markers): accuracy and cost of the
+"""Coupling-primitive benchmarks (kernels/ibm.py via warp_tumbler.immersed_boundary): accuracy and cost of the
 two solid-fraction methods at the seed's resolution, and the cost of the marker operations for the
 seed's 338 spheres. Prints what ran, on which device, and accuracy beside speed.
 
@@ -29,7 +29,7 @@ import numpy as np
 import warp as wp
 
 from warp_tumbler.fluid import FaceField, FluidGrid
-from warp_tumbler.markers import CouplingOptions, ImmersedBoundary, MarkerSet, exact_solid_fraction
+from warp_tumbler.immersed_boundary import CouplingOptions, ImmersedBoundary, MarkerSet, exact_solid_fraction
 
 METHODS = [("corner", 2), ("subsample", 2), ("subsample", 3), ("subsample", 4)]
 

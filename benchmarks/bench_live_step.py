@@ -15,7 +15,7 @@ import numpy as np
 import warp as wp
 
 from warp_tumbler.config import builtin_scene_path, load_config
-from warp_tumbler.coupling import LiquidStepper
+from warp_tumbler.liquid import LiquidStepper
 from warp_tumbler.simulation import Simulation
 
 

@@ -26,7 +26,7 @@ from bench_common import emit  # noqa: E402  (a sibling script module)
 from warp_tumbler.bench.cases import device_label
 from warp_tumbler.config import load_config
 from warp_tumbler.output import RunWriter
-from warp_tumbler.simulate import record
+from warp_tumbler.simulate_command import record
 from warp_tumbler.simulation import Simulation
 
 

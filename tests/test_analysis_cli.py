@@ -317,8 +317,8 @@ def test_liquid_run_report_draws_the_midplane_flow_time_averaged_and_at_an_avala
     snapshot whose surface speed is the largest of the avalanche peaks."""
     pytest.importorskip("matplotlib")
     from warp_tumbler.analysis import AnalysisSettings
-    from warp_tumbler.analysis.cli import analyze_run
-    from warp_tumbler.report import avalanche_peak_snapshots, midplane_flow
+    from warp_tumbler.analysis.command import analyze_run
+    from warp_tumbler.analysis.report import avalanche_peak_snapshots, midplane_flow
 
     time, position, velocity, radius, _, _ = avalanching_run(2.0, seed=3)
     midplane = np.broadcast_to(np.arange(time.size, dtype=np.float64)[:, None, None, None], (time.size, 9, 11, 3))

@@ -6,7 +6,7 @@ from dataclasses import replace
 import pytest
 
 from warp_tumbler.bench import run_suite
-from warp_tumbler.bench.report import markdown_table, pareto_front, plot_pareto, write_json
+from warp_tumbler.bench.pareto import markdown_table, pareto_front, plot_pareto, write_json
 from warp_tumbler.bench.suites import SUITES
 from warp_tumbler.cli import main
 

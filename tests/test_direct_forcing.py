@@ -1,4 +1,4 @@
-"""Direct forcing, the default coupling ([liquid] coupling = "direct", warp_tumbler/coupling.py):
+"""Direct forcing, the default coupling ([liquid] coupling = "direct", warp_tumbler/liquid.py):
 the markers drive the predicted liquid, the spheres move by Newton-Euler with the change of the
 liquid's momentum inside them (Kempe & Froehlich 2012). CPU device, coarse grids; the convergence
 in dt and h at d/h 6-16 is a GPU benchmark (docs/COUPLING.md, benchmarks/bench_ten_cate.py)."""

@@ -1,4 +1,4 @@
-"""Coupling primitives (kernels/ibm.py via warp_tumbler.markers): delta kernels, interpolation and
+"""Coupling primitives (kernels/ibm.py via warp_tumbler.immersed_boundary): delta kernels, interpolation and
 spreading, marker layouts, the rigid-motion fit, the straddling-cell rule, graph capture.
 
 Tolerances: float32 fields and markers give ~1e-7 relative round-off per operation; a delta sum
@@ -14,7 +14,7 @@ from fluid_helpers import marker_force_per_body
 
 from warp_tumbler.fluid import FaceField, FluidGrid
 from warp_tumbler.kernels import ibm
-from warp_tumbler.markers import (
+from warp_tumbler.immersed_boundary import (
     DELTA_SUPPORT,
     CouplingOptions,
     ImmersedBoundary,

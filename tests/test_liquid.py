@@ -1,4 +1,4 @@
-"""The liquid-immersed tumbler: spheres, liquid and drum coupled (warp_tumbler/coupling.py).
+"""The liquid-immersed tumbler: spheres, liquid and drum coupled (warp_tumbler/liquid.py).
 
 CPU device, coarse grids: each test names the physics it checks and why its bound is what it is.
 """

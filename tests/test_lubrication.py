@@ -417,7 +417,7 @@ def near_contact_scene(device):
     z = 0, B at least 4 h from every wall and sphere, C and D a pair 0.5 h apart (each listed as the
     other's neighbour), all moving through liquid at rest. The exclusion gap is 2 h."""
     from warp_tumbler.fluid import FluidGrid
-    from warp_tumbler.markers import ImmersedBoundary, MarkerSet
+    from warp_tumbler.immersed_boundary import ImmersedBoundary, MarkerSet
 
     h, r = 1.0e-3, 3.0e-3
     grid = FluidGrid.for_drum(diameter=36 * h, width=14 * h, cells_across_width=14, margin_cells=2)

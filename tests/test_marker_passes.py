@@ -1,4 +1,4 @@
-"""Multi-direct forcing of the sphere markers ([liquid] marker_forcing_passes, warp_tumbler/coupling.py),
+"""Multi-direct forcing of the sphere markers ([liquid] marker_forcing_passes, warp_tumbler/liquid.py),
 in the seed's coupling (coupling = "seed"), whose P2 these tests take apart.
 
 Each pass interpolates the field the previous passes left at the markers, forces, spreads on the
@@ -58,7 +58,7 @@ def test_marker_passes_are_validated():
 
 
 def test_one_pass_is_the_single_direct_forcing_bit_for_bit(device):
-    """passes = 1 (the default) is the one documented pass (markers.py's module doc) built from the
+    """passes = 1 (the default) is the one documented pass (immersed_boundary.py's module doc) built from the
     ImmersedBoundary primitives: interpolate, F_m = rho_f (U_target - U(X_m))/dt, spread on the
     fluid share, apply; the reaction F_m dV_m times the landed share. Exactly equal arrays, after
     a few steps so the liquid moves (the change kept default behaviour bit for bit). On the CPU the

@@ -364,7 +364,7 @@ def test_adapt_time_step_goes_on_at_the_shorter_step_by_itself(tmp_path, monkeyp
     snapshots those of the same stop resumed by hand with `--fluid-time-step 5e-4` (bit for bit on
     the CPU). A run that keeps stopping is given up after MAX_STEP_RETRIES shorter steps with an
     error that says so, its file failed but resumable."""
-    from warp_tumbler.simulate import MAX_STEP_RETRIES
+    from warp_tumbler.simulate_command import MAX_STEP_RETRIES
 
     plain = scene_file(tmp_path, "test_liquid_tiny", checkpoint_interval=0.02)
     adapting = tmp_path / "adapting.toml"

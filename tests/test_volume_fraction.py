@@ -13,7 +13,7 @@ import pytest
 import warp as wp
 
 from warp_tumbler.fluid import FluidGrid
-from warp_tumbler.markers import CouplingOptions, ImmersedBoundary, exact_ball_box_volume, exact_solid_fraction
+from warp_tumbler.immersed_boundary import CouplingOptions, ImmersedBoundary, exact_ball_box_volume, exact_solid_fraction
 
 H = 1.0e-3  # cell edge [m]
 METHODS = {"subsample": CouplingOptions(), "corner": CouplingOptions(solid_fraction="corner")}

@@ -17,7 +17,7 @@ import warp as wp
 
 from warp_tumbler.config import Config, ConfigError, LiquidConfig
 from warp_tumbler.fluid import FaceField, FluidGrid, FluidModel, PressureOptions
-from warp_tumbler.markers import CouplingOptions, MarkerSet, disc_rectangle_area
+from warp_tumbler.immersed_boundary import CouplingOptions, MarkerSet, disc_rectangle_area
 from warp_tumbler.model import Model, build_model
 
 
@@ -83,7 +83,7 @@ class LiquidScene:
     """rho_p [kg/m^3]."""
     direct: bool
     """[liquid] coupling = "direct": markers only, on u~, and Newton-Euler for the spheres; False: the
-    seed's hybrid forcing and rigid fit (coupling.py's module doc)."""
+    seed's hybrid forcing and rigid fit (liquid.py's module doc)."""
     marker_passes: int
     """Passes of the sphere markers per fluid step (multi-direct forcing); the drum's markers make one
     with the seed's coupling and take part in every pass with direct forcing."""

@@ -163,7 +163,7 @@ def plan_run(cfg: Config, duration: float | None = None) -> RunPlan:
     last = max(math.floor(duration / interval + 1e-9), first)
     checkpoint_every = max(1, round(cfg.output.checkpoint_interval / interval))
     if cfg.is_liquid:
-        from warp_tumbler.coupling import FLUID_STEPS_PER_BLOCK, liquid_substeps, substep_multiple
+        from warp_tumbler.liquid import FLUID_STEPS_PER_BLOCK, liquid_substeps, substep_multiple
         from warp_tumbler.scene import fluid_grid_for
 
         grid = fluid_grid_for(cfg)
@@ -210,7 +210,7 @@ def _live_plan(cfg: Config, grid, dem_dt_max: float, **slots) -> RunPlan:
     interval of an even number of rungs allows (one rung no longer than [liquid] time_step), the
     first fluid step [liquid] step_safety of the limits known in advance, the largest time_step.
     slots: the RunPlan fields that do not depend on the steps (first and last snapshot, ...)."""
-    from warp_tumbler.coupling import FLUID_STEPS_PER_BLOCK, substep_multiple
+    from warp_tumbler.liquid import FLUID_STEPS_PER_BLOCK, substep_multiple
 
     liquid, interval = cfg.liquid, cfg.output.snapshot_interval
     grain = substep_multiple(liquid.time_scheme)
@@ -401,7 +401,7 @@ class Simulation:
                                     seed=cfg.fill.seed, gravity=cfg.scene.gravity)
         self.state = make_state(self.model, position, velocity, control=self.scene.control)
         if cfg.is_liquid:
-            from warp_tumbler.coupling import LiquidStepper
+            from warp_tumbler.liquid import LiquidStepper
 
             self.stepper = LiquidStepper(self.scene.liquid, self.model, self.state, fluid_dt=self.plan.fluid_dt,
                                          substeps_per_fluid_step=self.plan.substeps_per_fluid_step,

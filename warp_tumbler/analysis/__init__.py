@@ -14,7 +14,7 @@ avalanches (static/dynamic angles), strip (profile, sliding box, fluxes), core (
 pipeline), runfile (HDF5 in and out), cli (the `analyze` sub-command), synthetic (test snapshots).
 """
 
-from warp_tumbler.analysis.cli import add_cli
+from warp_tumbler.analysis.command import add_cli
 from warp_tumbler.analysis.core import SEED_TABLE_1, AnalysisSettings, RunAnalysis, analyze_snapshots
 from warp_tumbler.analysis.runfile import RunData, RunFileError, read_run, write_analysis
 

@@ -53,7 +53,7 @@ def provenance(device: str) -> dict:
 def run_suite(suite, device: str, log=print) -> dict:
     """Every setting of `suite` on `device`: rows with cost, error and the Pareto front."""
     from warp_tumbler.bench import cases
-    from warp_tumbler.bench.report import pareto_front, setting_label
+    from warp_tumbler.bench.pareto import pareto_front, setting_label
 
     reference = None
     if suite.reference is not None:
@@ -77,16 +77,16 @@ def run_suite(suite, device: str, log=print) -> dict:
 
 
 def run_bench(args: argparse.Namespace) -> int:
-    from warp_tumbler.bench import cases, report
+    from warp_tumbler.bench import cases, pareto
     from warp_tumbler.bench.suites import CONSISTENCY, CONSISTENCY_DESCRIPTION, SUITES
     from warp_tumbler.errors import UserError
-    from warp_tumbler.simulate import pick_device
+    from warp_tumbler.simulate_command import pick_device
 
     if args.list:
         for name, suite in SUITES.items():
             print(f"{name} (v{suite.version}): {suite.description}")
             for s in suite.settings():
-                print("   ", report.setting_label(s, suite.baseline))
+                print("   ", pareto.setting_label(s, suite.baseline))
         print(f"{CONSISTENCY}: {CONSISTENCY_DESCRIPTION}")
         return 0
     device = pick_device(args.device)
@@ -115,13 +115,13 @@ def run_bench(args: argparse.Namespace) -> int:
             row["rounding_excess"] = cases.rounding_excess(row)
         result = {"suite": CONSISTENCY, "reference_device": f"{reference_device}, {reference_date}",
                   "reference_version": cases.CONSISTENCY_VERSION, "rows": rows, **provenance(device)}
-        table = report.consistency_table(result)
+        table = pareto.consistency_table(result)
     else:
         result = run_suite(SUITES[args.suite], device, log=lambda m: print(m, file=sys.stderr, flush=True))
-        table = report.markdown_table(result)
-        if not report.plot_pareto(result, args.out / f"{args.suite}.png"):
+        table = pareto.markdown_table(result)
+        if not pareto.plot_pareto(result, args.out / f"{args.suite}.png"):
             print("matplotlib not installed: no plot (pip install warp-tumbler[plot])", file=sys.stderr)
-    report.write_json(result, args.out / f"{args.suite}.json")
+    pareto.write_json(result, args.out / f"{args.suite}.json")
     (args.out / f"{args.suite}.md").write_text(table)
     print(table)
     if args.suite == CONSISTENCY and any(row["rounding_excess"] for row in result["rows"]):

@@ -53,7 +53,7 @@ def analyze_run(run: RunData, settings: AnalysisSettings) -> RunAnalysis:
 
 def summary_lines(run: RunData, analysis: RunAnalysis) -> list[str]:
     """A few lines per run for the terminal."""
-    from warp_tumbler.report import format_number, format_spread
+    from warp_tumbler.analysis.report import format_number, format_spread
 
     s = analysis.summary()
     deg = 180.0 / math.pi
@@ -80,7 +80,7 @@ def run_analyze(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise UserError(str(e)) from None
     if args.report:
-        from warp_tumbler.report import ensure_matplotlib
+        from warp_tumbler.analysis.report import ensure_matplotlib
 
         try:
             ensure_matplotlib()  # fail before the work, not after
@@ -100,12 +100,12 @@ def run_analyze(args: argparse.Namespace) -> int:
         print("\n".join(summary_lines(run, analysis)))
         results.append((run, analysis))
     if args.report:
-        from warp_tumbler.report import write_report
+        from warp_tumbler.analysis.report import write_report
 
         report = write_report(Path(args.report), results)
         print(f"report: {report}")
     if len(results) > 1:
-        from warp_tumbler.report import table_1_markdown
+        from warp_tumbler.analysis.report import table_1_markdown
 
         print()
         print(table_1_markdown(results))

@@ -7,7 +7,7 @@ launches kernels on arrays allocated in a constructor: nothing is read back or a
 step, so a whole coupled step can be captured in a graph.
 
 The order in which a coupled fluid step calls these primitives, for the default direct forcing and
-for the seed's coupling, is in warp_tumbler/coupling.py's module docstring; docs/METHOD.md section 4
+for the seed's coupling, is in warp_tumbler/liquid.py's module docstring; docs/METHOD.md section 4
 gives the method and docs/COUPLING.md the primitives and the reasons.
 """
 
@@ -293,7 +293,7 @@ def box_width_for(*, max_radius: float, spacing: float, smoothing_half_width_cel
 
 
 class ImmersedBoundary:
-    """The coupling primitives on one grid and device (warp_tumbler/coupling.py calls them in a step's order).
+    """The coupling primitives on one grid and device (warp_tumbler/liquid.py calls them in a step's order).
 
     Arrays it owns (float32 unless said):
     - ``solid_fraction``: alpha on each face family's control volumes (FaceField).

@@ -70,7 +70,7 @@ def plot_pareto(result: dict, path: Path) -> bool:
         import matplotlib.pyplot as plt
     except ImportError:
         return False
-    from warp_tumbler.report import plain_log_ticks
+    from warp_tumbler.analysis.report import plain_log_ticks
 
     rows, front = result["rows"], result["pareto"]
     fig, ax = plt.subplots(figsize=(6.4, 4.4))

@@ -49,7 +49,7 @@ import warp as wp
 
 from warp_tumbler.fluid import STAGES, FaceField, FluidSolver
 from warp_tumbler.kernels import coupling as ck
-from warp_tumbler.markers import ImmersedBoundary
+from warp_tumbler.immersed_boundary import ImmersedBoundary
 from warp_tumbler.model import Model, State
 from warp_tumbler.scene import LiquidScene
 from warp_tumbler.errors import SimulationError
