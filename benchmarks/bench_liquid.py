@@ -50,6 +50,39 @@ def phase_floors(stepper, iterations: int, launches: dict) -> dict:
     return out
 
 
+# The phases of a stage (liquid.LiquidStepper._stage) by the stepper's and solver's methods that launch them
+PHASE_METHODS = {
+    "dem": lambda stepper: [(stepper.dem, "record_block")],
+    "forcing": lambda stepper: [(stepper, name) for name in ("_drive_walls", "_mixture_into", "force_to_spheres",
+                                                             "force_to_surfaces", "force_to_drum", "move_spheres",
+                                                             "rigidify")],
+    "advance": lambda stepper: [(stepper.solver, "check_stability"), (stepper.solver, "advance_momentum")],
+    "pressure": lambda stepper: [(stepper.solver, "project")],
+}
+
+
+@contextlib.contextmanager
+def phases_timed(stepper, timer):
+    """Each phase method of `stepper` runs inside timer(phase) while this is open (instance
+    attributes shadow the methods; removed on exit)."""
+    wrapped = []
+    for phase, methods in PHASE_METHODS.items():
+        for owner, name in methods(stepper):
+            method = getattr(owner, name)
+
+            def timed(*args, _method=method, _phase=phase, **kwargs):
+                with timer(_phase):
+                    return _method(*args, **kwargs)
+
+            setattr(owner, name, timed)
+            wrapped.append((owner, name))
+    try:
+        yield
+    finally:
+        for owner, name in wrapped:
+            delattr(owner, name)
+
+
 class PhaseTimer:
     """GPU kernel time per phase name, summed over the eager launches inside each `with`."""
 
@@ -119,13 +152,13 @@ def main(argv=None):
     phases, top_kernels = {}, []
     if wp.get_device(device).is_cuda and args.profile_blocks > 0:
         timer = PhaseTimer()
-        stepper.phase_timer = timer
-        stepper.record_block()  # eager warm-up (the eager path's own first launches)
-        timer.active = True
-        iterations_before = stepper.pressure_stats().total_iterations
-        for _ in range(args.profile_blocks):
-            stepper.record_block()
-        wp.synchronize_device(device)
+        with phases_timed(stepper, timer):
+            stepper.record_block()  # eager warm-up (the eager path's own first launches)
+            timer.active = True
+            iterations_before = stepper.pressure_stats().total_iterations
+            for _ in range(args.profile_blocks):
+                stepper.record_block()
+            wp.synchronize_device(device)
         steps = 2 * args.profile_blocks
         launches = {name: timer.launches[name] / steps for name in timer.ms}
         iterations = (stepper.pressure_stats().total_iterations - iterations_before) / steps
@@ -133,7 +166,6 @@ def main(argv=None):
         phases = {name: {"gpu_ms_per_step": ms / steps, "launches_per_step": launches[name],
                          "floor_ms_per_step": 1e-3 * floors[name], "fraction_of_floor": 1e-3 * floors[name] / (ms / steps)}
                   for name, ms in timer.ms.items()}
-        stepper.phase_timer = None
         kernels = sorted(timer.kernel_ms.items(), key=lambda item: -item[1])
         top_kernels = [{"phase": phase, "kernel": kernel, "gpu_us_per_step": 1e3 * ms / steps,
                         "launches_per_step": timer.kernel_launches[phase, kernel] / steps}

@@ -39,7 +39,6 @@ time is the liquid's force on the sphere (drag, tests/test_drag.py, benchmarks/b
 
 from __future__ import annotations
 
-import contextlib
 import math
 import sys
 from fractions import Fraction
@@ -80,7 +79,6 @@ class LiquidStepper(Stepper):
         self.substeps_per_fluid_step = substeps_per_fluid_step
         self.use_graph = use_graph
         self._graphs = {}  # fluid step [DEM substeps] -> its block's graph, the present one's excepted
-        self.phase_timer = None  # benchmarks: name -> context manager, see _phase
         self.stage_span = 1.0  # the share of fluid_dt the stage being recorded advances
         self.prescribed, self.prescribed_velocity = liquid.prescribed, liquid.prescribed_velocity
         self.prescribed_count = liquid.prescribed_count
@@ -219,10 +217,6 @@ class LiquidStepper(Stepper):
         for c in self.force.components:
             c.zero_()
 
-    def _phase(self, name: str):
-        """A context around each phase's launches: nothing, unless a benchmark set `phase_timer`."""
-        return self.phase_timer(name) if self.phase_timer is not None else contextlib.nullcontext()
-
     def _fluid_step(self, current, following):
         """One fluid step current -> following: each of the scheme's stages in the order of the
         module doc (RK3's three run current -> following -> current -> following)."""
@@ -233,37 +227,36 @@ class LiquidStepper(Stepper):
     def _stage(self, current, following, stage, *, check: bool):
         """One stage (the whole step for Euler and AB2): P1 over span dt, P2, F1 with the stage's
         weights, the forcing, F2 over span dt, P3."""
-        s, m, dt = self.state, self.model, self.fluid_dt
+        dt = self.fluid_dt
         self.stage_span = stage.span
-        with self._phase("dem"):
-            self.dem.record_block(substeps=round(stage.span * self.substeps_per_fluid_step))  # P1
-        with self._phase("forcing"):
-            wp.launch(ck.drum_speed_to_walls, dim=1, device=self.device,
-                      inputs=[s.drum_drive, s.step_counter, m.dt], outputs=[self.solver.wall_angular_velocity])
-            self._mixture_into(following, fields=not self.direct)  # P2: alpha, rho^{n+1}, mu^{n+1}
-            if not self.direct:
-                self.force_to_spheres(current)  # seed P2: u^n to the spheres' velocity after their contacts
-        with self._phase("advance"):
-            # The faces a forcing resets to rigid motion every step are left out of the advection
-            # limit: seed, alpha^{n+1} of spheres and drum body (P2 above: u^n was just forced there;
-            # with [liquid] exclusion_volume the cut faces near a contact are not forced, yet weighted
-            # as if they were); direct, only the drum's body. Checked once per step, from u^n.
-            if check:
-                forced = self.drum_body_share if self.direct else self.ib.solid_fraction
-                self.solver.check_stability(state=current, dt=dt, forced_fraction=forced)
-            self.solver.advance_momentum(state_in=current, state_out=following, dt=dt, stage=stage)  # F1: u~
-        with self._phase("forcing"):
-            if self.direct:
-                self.force_to_surfaces(following)  # P2 and B on u~
-            else:
-                self.force_to_drum(following)  # B, on u~
-        with self._phase("pressure"):
-            self.solver.project(state_in=current, state_out=following, dt=stage.span * dt)  # F2
-        with self._phase("forcing"):
-            if self.direct:
-                self.move_spheres(following)  # P3: Newton-Euler
-            else:
-                self.rigidify(following)  # P3: the seed's fit
+        self.dem.record_block(substeps=round(stage.span * self.substeps_per_fluid_step))  # P1
+        self._drive_walls()
+        self._mixture_into(following, fields=not self.direct)  # P2: alpha, rho^{n+1}, mu^{n+1}
+        if not self.direct:
+            self.force_to_spheres(current)  # seed P2: u^n to the spheres' velocity after their contacts
+        # The faces a forcing resets to rigid motion every step are left out of the advection
+        # limit: seed, alpha^{n+1} of spheres and drum body (P2 above: u^n was just forced there;
+        # with [liquid] exclusion_volume the cut faces near a contact are not forced, yet weighted
+        # as if they were); direct, only the drum's body. Checked once per step, from u^n.
+        if check:
+            forced = self.drum_body_share if self.direct else self.ib.solid_fraction
+            self.solver.check_stability(state=current, dt=dt, forced_fraction=forced)
+        self.solver.advance_momentum(state_in=current, state_out=following, dt=dt, stage=stage)  # F1: u~
+        if self.direct:
+            self.force_to_surfaces(following)  # P2 and B on u~
+        else:
+            self.force_to_drum(following)  # B, on u~
+        self.solver.project(state_in=current, state_out=following, dt=stage.span * dt)  # F2
+        if self.direct:
+            self.move_spheres(following)  # P3: Newton-Euler
+        else:
+            self.rigidify(following)  # P3: the seed's fit
+
+    def _drive_walls(self):
+        """The end plates' angular velocity at the stage's start, from the drum's drive and clock."""
+        s = self.state
+        wp.launch(ck.drum_speed_to_walls, dim=1, device=self.device,
+                  inputs=[s.drum_drive, s.step_counter, self.model.dt], outputs=[self.solver.wall_angular_velocity])
 
     @property
     def stage_buoyant_gravity_step(self) -> wp.vec3:
