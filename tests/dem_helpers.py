@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from warp_tumbler.config import config_from_dict
-from warp_tumbler.model import build_model, dem_step_limits, make_state
+from warp_tumbler.dem_model import build_model, dem_step_limits, make_state
 from warp_tumbler.scene import Control
 from warp_tumbler.stepper import DEMStepper
 

@@ -5,7 +5,7 @@ import math
 import pytest
 
 from warp_tumbler.config import ConfigError, builtin_scene_names, config_from_dict, load_config
-from warp_tumbler.model import dem_step_limits
+from warp_tumbler.dem_model import dem_step_limits
 
 
 def base():

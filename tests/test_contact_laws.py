@@ -14,7 +14,7 @@ import warp as wp
 from dem_helpers import DIAMETER, G, MASS, RADIUS, make_stepper, run_recording, scene
 from warp_tumbler.contact import contact_time, damping_ratio
 from warp_tumbler.kernels import dem as dem_kernels
-from warp_tumbler.model import make_contact_law
+from warp_tumbler.dem_model import make_contact_law
 
 
 def crossing_times(t, signal):

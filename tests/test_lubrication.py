@@ -18,7 +18,7 @@ from dem_helpers import DENSITY, DIAMETER, MASS, RADIUS, run_recording
 from fluid_helpers import marker_force_per_body
 from warp_tumbler.config import ConfigError, config_from_dict
 from warp_tumbler.kernels import dem
-from warp_tumbler.model import Lubrication, build_model, dem_step_limits, make_contact_law, make_state
+from warp_tumbler.dem_model import Lubrication, build_model, dem_step_limits, make_contact_law, make_state
 from warp_tumbler.scene import Control
 from warp_tumbler.stepper import DEMStepper
 

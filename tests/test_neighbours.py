@@ -6,7 +6,7 @@ import warp as wp
 
 from dem_helpers import DIAMETER, RADIUS, scene
 from warp_tumbler.kernels import dem as dem_kernels
-from warp_tumbler.model import build_model, dem_step_limits, make_state
+from warp_tumbler.dem_model import build_model, dem_step_limits, make_state
 from warp_tumbler.scene import Control
 from warp_tumbler.stepper import DEMStepper
 

@@ -49,7 +49,7 @@ import warp as wp
 from warp_tumbler.fluid import STAGES, FaceField, FluidSolver
 from warp_tumbler.kernels import coupling as ck
 from warp_tumbler.immersed_boundary import ImmersedBoundary
-from warp_tumbler.model import Model, State
+from warp_tumbler.dem_model import DemModel, DemState
 from warp_tumbler.scene import LiquidScene
 from warp_tumbler.errors import SimulationError
 from warp_tumbler.stepper import DEMStepper, Stepper
@@ -66,7 +66,7 @@ class LiquidStepper(Stepper):
 
     unstable_step_advice = ", or lower [liquid] time_step"
 
-    def __init__(self, liquid: LiquidScene, model: Model, state: State, *, fluid_dt: float,
+    def __init__(self, liquid: LiquidScene, model: DemModel, state: DemState, *, fluid_dt: float,
                  substeps_per_fluid_step: int, use_graph: bool = True, record_forcing: bool | None = None):
         """liquid: the scene's liquid half (scene.build_liquid_scene). record_forcing: keep the
         per-sphere forcing impulse (one more moment pass per step); default on when spheres are

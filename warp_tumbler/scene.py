@@ -1,4 +1,4 @@
-"""A scene from its Config: the DEM Model, the liquid's LiquidScene (liquid scenes only) and the
+"""A scene from its Config: the DemModel, the liquid's LiquidScene (liquid scenes only) and the
 drum's Control, in the manner of Newton's Model / State / Control.
 
 Everything a run works out from the config once happens here: the grid and its spacing rule, the
@@ -18,7 +18,7 @@ import warp as wp
 from warp_tumbler.config import Config, ConfigError, LiquidConfig
 from warp_tumbler.fluid import FaceField, FluidGrid, FluidModel, PressureOptions
 from warp_tumbler.immersed_boundary import CouplingOptions, MarkerSet, disc_rectangle_area
-from warp_tumbler.model import Model, build_model
+from warp_tumbler.dem_model import DemModel, build_model
 
 
 def fluid_grid_for(cfg: Config) -> FluidGrid:
@@ -56,7 +56,7 @@ def fluid_model(cfg: Config, grid: FluidGrid | None = None) -> FluidModel:
 @dataclass(frozen=True, kw_only=True)
 class Control:
     """The drum's drive: the end plates and cylinder reach drum_angular_velocity [rad/s] by a linear
-    ramp over spin_up_time [s] (State.drum_drive holds it on the device)."""
+    ramp over spin_up_time [s] (DemState.drum_drive holds it on the device)."""
 
     drum_angular_velocity: float
     spin_up_time: float
@@ -102,9 +102,9 @@ class LiquidScene:
     """1 for a kinematic sphere ([particles] prescribed_velocity), int32."""
     prescribed_velocity: wp.array
     prescribed_count: int
-    contact_model: Model
+    contact_model: DemModel
     """The model the DEM substeps use: prescribed spheres infinitely heavy, so contacts do not move
-    them (the scene's Model itself when none is prescribed)."""
+    them (the scene's DemModel itself when none is prescribed)."""
     drum_radius: float
     drum_width: float
     exclusion_gap: float
@@ -157,7 +157,7 @@ def _forced_radius(cfg: Config, radius: np.ndarray, h: float) -> tuple[np.ndarra
     return forced, retraction
 
 
-def _contact_model(model: Model, free: np.ndarray) -> Model:
+def _contact_model(model: DemModel, free: np.ndarray) -> DemModel:
     if free.all():
         return model
     return dataclasses.replace(model, **{
@@ -165,7 +165,7 @@ def _contact_model(model: Model, free: np.ndarray) -> Model:
         for name in ("particle_inv_mass", "particle_inv_inertia")})
 
 
-def build_liquid_scene(cfg: Config, model: Model) -> LiquidScene:
+def build_liquid_scene(cfg: Config, model: DemModel) -> LiquidScene:
     """The liquid half of a scene on the model's device."""
     liquid, device = cfg.liquid, model.device
     grid = fluid_grid_for(cfg)
@@ -221,7 +221,7 @@ def build_liquid_scene(cfg: Config, model: Model) -> LiquidScene:
 class Scene:
     """What a run is built from: the DEM model, the liquid's (None for a dry scene) and the drive."""
 
-    model: Model
+    model: DemModel
     liquid: LiquidScene | None
     control: Control
 

@@ -30,7 +30,7 @@ from warp_tumbler.config import Config, ConfigError, config_to_dict
 from warp_tumbler.errors import SimulationError
 from warp_tumbler.fill import lattice_fill, start_from_file
 from warp_tumbler.kernels import grid as gk
-from warp_tumbler.model import dem_step_limits, make_state
+from warp_tumbler.dem_model import dem_step_limits, make_state
 from warp_tumbler.scene import build_scene
 from warp_tumbler.step_control import LIQUID_STEP_SAFETY
 from warp_tumbler.stepper import DEMStepper
@@ -369,7 +369,7 @@ class FillInfo:
 
 
 class Simulation:
-    """One scene on one device: Model, State and stepper, plus fill, flag checks, checkpoints and
+    """One scene on one device: DemModel, DemState and stepper, plus fill, flag checks, checkpoints and
     the recording loop.
 
     `position` / `velocity` (N, 3) replace the lattice fill and the rest it starts from; centres

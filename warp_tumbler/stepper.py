@@ -18,10 +18,10 @@ import numpy as np
 import warp as wp
 
 from warp_tumbler.kernels import dem as dem_kernels
-from warp_tumbler.model import Model, State
+from warp_tumbler.dem_model import DemModel, DemState
 
 
-def cell_grid(model: Model) -> dem_kernels.CellGrid:
+def cell_grid(model: DemModel) -> dem_kernels.CellGrid:
     """Cells of at least one search radius over the drum's bounding box, with a cell of margin."""
     width = model.search_radius
     lower = np.array([-model.drum.radius - width, -model.drum.radius - width, -width])
@@ -33,7 +33,7 @@ def cell_grid(model: Model) -> dem_kernels.CellGrid:
     return grid
 
 
-def cell_capacity(model: Model) -> int:
+def cell_capacity(model: DemModel) -> int:
     """Spheres a cell can hold: centres at least ~1.9 r_min apart in a cube of one search radius."""
     radius = model.particle_radius.numpy()
     if radius.size == 0:
@@ -139,9 +139,9 @@ class Stepper(GraphStepper):
 
 
 class DEMStepper(Stepper):
-    """Advances a State by blocks of DEM substeps (contact forces, walls, gravity, integration)."""
+    """Advances a DemState by blocks of DEM substeps (contact forces, walls, gravity, integration)."""
 
-    def __init__(self, model: Model, state: State, *, substeps: int, use_graph: bool = True,
+    def __init__(self, model: DemModel, state: DemState, *, substeps: int, use_graph: bool = True,
                  gravity: tuple | None = None, speed_limit: float = math.inf):
         if substeps < 2 or substeps % 2:
             raise ValueError(f"substeps = {substeps}: must be even and >= 2 (ping-pong buffers)")
@@ -228,7 +228,7 @@ class DEMStepper(Stepper):
         return self
 
     def state_arrays(self) -> dict:
-        """The DEM's share of a checkpoint: the State's fields, the pending list rebuild and the
+        """The DEM's share of a checkpoint: the DemState's fields, the pending list rebuild and the
         overlap record since the last snapshot (both carry over)."""
         arrays = {f"dem/{name}": getattr(self.state, name) for name in self.state.CHECKPOINT_FIELDS}
         arrays["dem/rebuild_flag"] = self.state.rebuild_flag
@@ -266,7 +266,7 @@ class DEMStepper(Stepper):
 
     @staticmethod
     def status_from_flags(flags: np.ndarray) -> dict:
-        """status() from a host copy of State.status_flags (one taken on the stream, not now)."""
+        """status() from a host copy of DemState.status_flags (one taken on the stream, not now)."""
         return {"neighbour_overflow": bool(flags[dem_kernels.FLAG_NEIGHBOUR_OVERFLOW]),
                 "skin_overrun": bool(flags[dem_kernels.FLAG_SKIN_OVERRUN]),
                 "nonfinite": bool(flags[dem_kernels.FLAG_NONFINITE]),

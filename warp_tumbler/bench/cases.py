@@ -25,7 +25,7 @@ import warp as wp
 
 from warp_tumbler.config import Config, config_from_dict, config_to_dict, load_config
 from warp_tumbler.drag import terminal_speed_in_tube
-from warp_tumbler.model import build_model, dem_step_limits, make_state
+from warp_tumbler.dem_model import build_model, dem_step_limits, make_state
 from warp_tumbler.scene import Control
 from warp_tumbler.simulation import Simulation
 from warp_tumbler.stepper import DEMStepper

@@ -1,7 +1,7 @@
-"""Model (what does not change during a run) and State (what a step advances) for the DEM.
+"""DemModel (what does not change during a run) and DemState (what a step advances) for the DEM.
 
-A Model is built from a Config; a State holds device arrays only, so that a step is a fixed
-sequence of kernel launches (graph-capturable) and a checkpoint is a copy of the State.
+A DemModel is built from a Config; a DemState holds device arrays only, so that a step is a fixed
+sequence of kernel launches (graph-capturable) and a checkpoint is a copy of the DemState.
 """
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ def scene_lubrication(cfg: Config) -> Lubrication:
 
 
 @dataclass(kw_only=True)
-class Model:
+class DemModel:
     """Static description of a DEM scene on one device.
 
     particle_radius: sphere radii [m], shape (N,)
@@ -149,8 +149,8 @@ def dem_step_limits(cfg: Config) -> tuple[float, float]:
     return t_c, dt_max
 
 
-def build_model(cfg: Config, *, device: str, dt: float) -> Model:
-    """The Model of a scene with DEM step `dt` (at most dem_step_limits(cfg)[1])."""
+def build_model(cfg: Config, *, device: str, dt: float) -> DemModel:
+    """The DemModel of a scene with DEM step `dt` (at most dem_step_limits(cfg)[1])."""
     t_c, dt_max = dem_step_limits(cfg)
     if dt > dt_max * (1.0 + 1e-6):
         raise ValueError(f"dt = {dt!r} s exceeds the DEM limit {dt_max!r} s (contact time / steps_per_contact_time)")
@@ -168,7 +168,7 @@ def build_model(cfg: Config, *, device: str, dt: float) -> Model:
     drum.width = cfg.drum.width
     travel_skin = cfg.neighbours.skin if cfg.neighbours.skin is not None else 0.2 * cfg.particles.diameter
     lubrication_range = lubrication.cutoff_gap if lubrication.enabled else 0.0
-    return Model(
+    return DemModel(
         device=device,
         particle_count=n,
         particle_radius=wp.array(radius, dtype=float, device=device),
@@ -191,7 +191,7 @@ def build_model(cfg: Config, *, device: str, dt: float) -> Model:
 
 
 @dataclass(kw_only=True)
-class State:
+class DemState:
     """Everything a DEM step advances, on the device.
 
     position, velocity, angular_velocity: [m] (vec3d), [m/s], [rad/s] (vec3), shape (N,). Their *_alt twins
@@ -224,9 +224,9 @@ class State:
                          "tangential_spring", "wall_spring", "position_at_build", "step_counter", "drum_drive")
 
 
-def make_state(model: Model, position: np.ndarray, velocity: np.ndarray | None = None,
-               angular_velocity: np.ndarray | None = None, *, control) -> State:
-    """A State at the given sphere centres [m] (velocities default to rest), with no contact history,
+def make_state(model: DemModel, position: np.ndarray, velocity: np.ndarray | None = None,
+               angular_velocity: np.ndarray | None = None, *, control) -> DemState:
+    """A DemState at the given sphere centres [m] (velocities default to rest), with no contact history,
     driven by `control` (scene.Control)."""
     n, k, device = model.particle_count, model.max_neighbours, model.device
     position = np.asarray(position, dtype=np.float64).reshape(n, 3)
@@ -240,7 +240,7 @@ def make_state(model: Model, position: np.ndarray, velocity: np.ndarray | None =
     def vec3d(a):
         return wp.array(a, dtype=wp.vec3d, device=device)
 
-    return State(
+    return DemState(
         position=vec3d(position),
         velocity=vec3(velocity),
         angular_velocity=vec3(angular_velocity),
