@@ -43,7 +43,7 @@ def test_oil_scenes_leave_the_advection_check_room_for_their_flow(name):
     # must pass RK3's diamond with every component at that speed, so the controller always has one
     from warp_tumbler.scene import fluid_grid_for
     from warp_tumbler.kernels import grid as gk
-    from warp_tumbler.simulation import plan_run
+    from warp_tumbler.plan import plan_run
 
     assert cfg.liquid.time_scheme == "rk3"
     h, plan = fluid_grid_for(cfg).spacing, plan_run(cfg)

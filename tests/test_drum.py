@@ -10,7 +10,8 @@ import pytest
 from warp_tumbler.analysis.frame import bed_coordinates, to_drum_plane
 from warp_tumbler.analysis.surface import SurfaceGrid, fit_free_surface
 from warp_tumbler.config import load_config
-from warp_tumbler.simulation import Simulation, plan_run
+from warp_tumbler.plan import plan_run
+from warp_tumbler.simulation import Simulation
 
 
 def core_rotation(snapshot, cfg, depth):

@@ -142,7 +142,7 @@ def test_oil_scenes_plan_whole_steps():
     """The seed's oil scenes: oil numbers, d/h near 10, the fluid step filled by whole DEM
     substeps and snapshots on block ends."""
     from warp_tumbler.scene import fluid_grid_for
-    from warp_tumbler.simulation import plan_run
+    from warp_tumbler.plan import plan_run
 
     for rpm in (2, 5, 20):
         cfg = load_config(f"oil_{rpm}rpm")

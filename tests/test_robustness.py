@@ -17,14 +17,9 @@ from warp_tumbler.cli import main
 from warp_tumbler.config import ConfigError, builtin_scene_path, config_from_dict, load_config
 from warp_tumbler.scene import fluid_grid_for
 from warp_tumbler.output import read_checkpoint
-from warp_tumbler.simulation import (
-    LIQUID_STEP_SAFETY,
-    Simulation,
-    SimulationError,
-    liquid_step_limits,
-    plan_run,
-    runaway_speed_limit,
-)
+from warp_tumbler.plan import liquid_step_limits, plan_run, runaway_speed_limit
+from warp_tumbler.simulation import Simulation, SimulationError
+from warp_tumbler.step_control import LIQUID_STEP_SAFETY
 
 
 def edited(tmp_path, scene, edits, name="scene.toml"):

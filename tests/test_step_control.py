@@ -11,7 +11,8 @@ import pytest
 
 from warp_tumbler.cli import main
 from warp_tumbler.config import ConfigError, builtin_scene_path, load_config
-from warp_tumbler.simulation import Simulation, plan_run
+from warp_tumbler.plan import plan_run
+from warp_tumbler.simulation import Simulation
 from warp_tumbler.step_control import LiveStepControl
 
 from test_resume import assert_same_run, interrupt_after

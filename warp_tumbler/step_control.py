@@ -49,7 +49,7 @@ class LiveStepControl:
 
     @classmethod
     def for_plan(cls, plan, *, safety: float) -> "LiveStepControl":
-        """The controller of a live RunPlan (simulation._live_plan), starting at its first step."""
+        """The controller of a live RunPlan (plan._live_plan), starting at its first step."""
         grain = plan.fluid_step_grain
         return cls(grain=grain, dem_dt=plan.dt, pairs_per_interval=plan.substeps_per_snapshot // (2 * grain),
                    max_rung=plan.max_substeps_per_fluid_step // grain, safety=safety,
