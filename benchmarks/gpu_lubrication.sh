@@ -5,7 +5,7 @@
 #            (bench_gondret.py; ~2-3 min, St 742 last and dearest)
 #   oil5     the oil drum at 5 rpm, lubrication on and off, on a shortened recording (OIL5 = duration,
 #            record_start, timeout per run [s]; at the scenes' 0.4 ms step a 4.5 s run took 66 s wall
-#            on an H100 (session 6), the bed reaching its angle by ~1.5 s and its first avalanche at
+#            on an H100 (2026-12-13), the bed reaching its angle by ~1.5 s and its first avalanche at
 #            ~2.7 s; the 8 s 2 rpm runs 114 s)
 #   oil2     the same at 2 rpm (OIL2; the bed needs ~3.5 s to reach its static angle, so ~8 s and more)
 #   gondretcure  the same five bounces with the near-contact cure (bench_gondret.py --cure: [liquid]
@@ -13,7 +13,7 @@
 #            lubrication on and off (~2 x the gondret part; speed margin 3, unmeasured: the exclusion lets
 #            the film's liquid leave the gap faster than the default margin's 2.5 U)
 # then `warp-tumbler analyze` on the oil runs. Default PARTS="gondret oil5": about 5 minutes (H100,
-# session 6). The 2 rpm pair: ~4 min. The seed protocol (one turn + 10 s) took 305 s for oil_5rpm;
+# 2026-12-13). The 2 rpm pair: ~4 min. The seed protocol (one turn + 10 s) took 305 s for oil_5rpm;
 # 2 rpm (40 s) needs more than one call: `simulate --resume`. Both modes of a pair use the same scene and
 # fluid step: the scene's own (configs/oil_*rpm_lubrication.toml) unless OIL_TIME_STEP is set.
 # Run from the repository root after `source /tmp/devwarp/use.sh`; text results go to $OUT (the run

@@ -458,9 +458,9 @@ def test_partials_are_block_sums_added_in_a_fixed_order(lanes, device, cpu_block
 # Iterations and relative residuals of the 16^3 lattice problem below before the partials
 # (float64 atomics of the block sums; measured on the CPU, where the atomics ran in block order,
 # so the partials summed in block order give the same bits there): cold, then warm-started from
-# the last solution for b (1 + 0.01 k) + c_k noise. Jacobi's still hold to the bit after session
-# 10's flat indexing (kernels/pressure.py Stencil: the same operations in the same order).
-# Multigrid's were re-pinned in session 10, when the residual after the black half sweep became
+# the last solution for b (1 + 0.01 k) + c_k noise. Jacobi's still hold to the bit after the
+# flat indexing of 2026-12-14 (commit 4fcc99c; kernels/pressure.py Stencil: the same operations in the same order).
+# Multigrid's were re-pinned in the same commit, when the residual after the black half sweep became
 # exactly 0 at the black cells (multigrid.residual_pair; it was float32 round-off there): the same
 # iterations, the residuals moved by round-off (3.7402e-7, 2.3671e-7, 8.2684e-7 before).
 PINNED_SOLVES = {
