@@ -33,7 +33,9 @@ import warp as wp
 
 from bench_common import emit, replay  # noqa: E402  (a sibling script module)
 
-from warp_tumbler.fluid import FaceField, FluidGrid, FluidModel, FluidSolver, PressureOptions
+from warp_tumbler.fluid import FluidModel, FluidSolver
+from warp_tumbler.fluid_grid import FaceField, FluidGrid
+from warp_tumbler.pressure_solver import PressureOptions
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))

@@ -28,7 +28,7 @@ import time
 import numpy as np
 import warp as wp
 
-from warp_tumbler.fluid import FaceField, FluidGrid
+from warp_tumbler.fluid_grid import FaceField, FluidGrid
 from warp_tumbler.immersed_boundary import CouplingOptions, ImmersedBoundary, MarkerSet, exact_solid_fraction
 
 METHODS = [("corner", 2), ("subsample", 2), ("subsample", 3), ("subsample", 4)]

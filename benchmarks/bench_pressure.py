@@ -44,7 +44,9 @@ import warp as wp
 
 from bench_common import emit, replay  # noqa: E402  (a sibling script module)
 
-from warp_tumbler.fluid import FluidGrid, FluidModel, FluidSolver, PressureOptions, PressureSolver
+from warp_tumbler.fluid import FluidModel, FluidSolver
+from warp_tumbler.fluid_grid import FluidGrid
+from warp_tumbler.pressure_solver import PressureOptions, PressureSolver
 from warp_tumbler.kernels import multigrid as mgk
 
 DRUM_DIAMETER = 0.1794  # [m]

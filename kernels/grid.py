@@ -50,7 +50,7 @@ Array3 = wp.array3d(dtype=wp.float32)
 
 @wp.struct
 class Grid:
-    """A uniform box of cubic cells (device side of ``warp_tumbler.fluid.FluidGrid``)."""
+    """A uniform box of cubic cells (device side of ``warp_tumbler.fluid_grid.FluidGrid``)."""
 
     shape: wp.vec3i  # cells along x, y, z
     spacing: wp.float32  # cell edge h [m]

@@ -298,7 +298,7 @@ def solve_coarsest(n: wp.vec3i, pairs: int, beta_x: Flat, beta_y: Flat, beta_z: 
 
 # --- the coarse end of the hierarchy in one block (shared layout) ---------------------------------
 #
-# The block's levels (levels[_block_start:] of fluid.PressureSolver) live in one packed float32
+# The block's levels (levels[_block_start:] of pressure_solver.PressureSolver) live in one packed float32
 # buffer, in the order coarse_end_packing gives: the three beta of every level and the top level's
 # b first (what the block loads), then x, r and the lower levels' b (what the block computes
 # itself). In the kernel the buffer is a shared tile, and each level's arrays are flat wp.array

@@ -10,8 +10,9 @@ import pytest
 import warp as wp
 
 import fluid_helpers as fh
-from warp_tumbler.fluid import (FaceField, FluidGrid, FluidModel, FluidSolver, FluidStabilityError, PressureOptions,
-                                stage_starts)
+from warp_tumbler.fluid import FluidModel, FluidSolver, FluidStabilityError, stage_starts
+from warp_tumbler.fluid_grid import FaceField, FluidGrid
+from warp_tumbler.pressure_solver import PressureOptions
 
 AMPLITUDE = 0.3  # manufactured flow: |u| up to ~1.4 m/s in the unit box
 OMEGA = 20.0  # [rad/s] its time modulation T(t) = 1 + 0.5 sin(OMEGA t)

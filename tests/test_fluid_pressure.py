@@ -11,7 +11,9 @@ import pytest
 import warp as wp
 
 from fluid_helpers import apply_pressure_operator, divergence, solve_pressure_reference
-from warp_tumbler.fluid import FluidGrid, FluidModel, FluidSolver, PressureOptions, PressureSolver
+from warp_tumbler.fluid import FluidModel, FluidSolver
+from warp_tumbler.fluid_grid import FluidGrid
+from warp_tumbler.pressure_solver import PressureOptions, PressureSolver
 from warp_tumbler.kernels import multigrid as mgk
 from warp_tumbler.kernels import pressure as pk
 

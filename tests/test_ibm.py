@@ -12,7 +12,7 @@ import pytest
 import warp as wp
 from fluid_helpers import marker_force_per_body
 
-from warp_tumbler.fluid import FaceField, FluidGrid
+from warp_tumbler.fluid_grid import FaceField, FluidGrid
 from warp_tumbler.kernels import ibm
 from warp_tumbler.immersed_boundary import (
     DELTA_SUPPORT,

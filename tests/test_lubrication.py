@@ -416,7 +416,7 @@ def near_contact_scene(device):
     """Four spheres (r = 3h, h = 1 mm) in a drum grid (R = 18 h, W = 14 h): A 0.5 h above the plate
     z = 0, B at least 4 h from every wall and sphere, C and D a pair 0.5 h apart (each listed as the
     other's neighbour), all moving through liquid at rest. The exclusion gap is 2 h."""
-    from warp_tumbler.fluid import FluidGrid
+    from warp_tumbler.fluid_grid import FluidGrid
     from warp_tumbler.immersed_boundary import ImmersedBoundary, MarkerSet
 
     h, r = 1.0e-3, 3.0e-3
@@ -446,7 +446,7 @@ def test_exclusion_switches_off_markers_near_walls_and_partners(device):
     nothing and its sphere takes no reaction for it; every other marker's force is unchanged bit for
     bit, and so is the force recorded for sphere B, which is nowhere near another surface."""
     grid, ib, centres, position, radius, velocity, spin, markers, rule = near_contact_scene(device)
-    from warp_tumbler.fluid import FaceField
+    from warp_tumbler.fluid_grid import FaceField
 
     ib.update_markers(markers=markers, position=position, velocity=velocity, angular_velocity=spin)
     ib.interpolate(velocity=FaceField.zeros(grid, device=device), markers=markers)
@@ -479,7 +479,7 @@ def test_fractional_exclusion_gap_excludes_exactly_the_markers_within_it(device)
     0.75 h exactly the markers closer than 0.75 h to the plate or the partner lose their force (fewer
     than at 2 h, and a strict subset of them); all others are unchanged bit for bit."""
     from warp_tumbler.bounce import GONDRET_CASES, BounceSetup, bounce_scene
-    from warp_tumbler.fluid import FaceField
+    from warp_tumbler.fluid_grid import FaceField
 
     cfg = bounce_scene(GONDRET_CASES[0], BounceSetup(overrides={"liquid.exclusion_gap_cells": 0.75}))
     assert cfg.liquid.exclusion_gap_cells == 0.75
@@ -512,7 +512,7 @@ def test_exclusion_leaves_out_cut_faces_near_the_plate_and_keeps_the_fit_exact(d
     that are far from walls, gets the same force bit for bit. The rigid fit uses the same weights, so
     a rigid field is still returned exactly (1e-5)."""
     grid, ib, centres, position, radius, velocity, spin, markers, rule = near_contact_scene(device)
-    from warp_tumbler.fluid import FaceField
+    from warp_tumbler.fluid_grid import FaceField
 
     ib.compute_solid_fraction(position=position, radius=radius)
     rho = wp.full(grid.shape, 2000.0, dtype=wp.float32, device=device)

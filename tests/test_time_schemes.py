@@ -8,7 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from warp_tumbler.fluid import STAGES, FluidGrid, FluidModel, FluidSolver, PressureOptions
+from warp_tumbler.fluid import STAGES, FluidModel, FluidSolver
+from warp_tumbler.fluid_grid import FluidGrid
+from warp_tumbler.pressure_solver import PressureOptions
 from warp_tumbler.kernels import grid as gk
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warp_tumbler.fluid import FluidGrid
+from warp_tumbler.fluid_grid import FluidGrid
 from warp_tumbler.immersed_boundary import CouplingOptions, ImmersedBoundary, exact_ball_box_volume, exact_solid_fraction
 
 H = 1.0e-3  # cell edge [m]

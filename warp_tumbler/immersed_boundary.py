@@ -20,7 +20,7 @@ import numpy as np
 import warp as wp
 
 from warp_tumbler.config import liquid_default
-from warp_tumbler.fluid import FaceField, FluidGrid
+from warp_tumbler.fluid_grid import FaceField, FluidGrid
 from warp_tumbler.kernels import ibm
 
 __all__ = [

@@ -46,7 +46,8 @@ from fractions import Fraction
 import numpy as np
 import warp as wp
 
-from warp_tumbler.fluid import STAGES, FaceField, FluidSolver
+from warp_tumbler.fluid import STAGES, FluidSolver
+from warp_tumbler.fluid_grid import FaceField
 from warp_tumbler.kernels import coupling as ck
 from warp_tumbler.immersed_boundary import ImmersedBoundary
 from warp_tumbler.dem_model import DemModel, DemState
@@ -542,7 +543,8 @@ class LiquidStepper(Stepper):
         return ny, nx, self.midplane_origin(), self.grid.spacing
 
     def snapshot_values(self, readout: dict) -> dict:
-        from warp_tumbler.fluid import PressureSolveStats, StabilityReport
+        from warp_tumbler.fluid import StabilityReport
+        from warp_tumbler.pressure_solver import PressureSolveStats
 
         stats = PressureSolveStats.from_host(readout["pressure_scalars"], readout["pressure_counters"])
         return dict(liquid_velocity_midplane=readout["midplane"], pressure_iterations=stats.iterations,
@@ -598,7 +600,7 @@ class LiquidStepper(Stepper):
         """[liquid] pressure_unconverged: solves that stopped at the iteration cap since the last check
         stop the run or are said on stderr (the counter is sticky on the device; the run file keeps it
         per snapshot)."""
-        from warp_tumbler.fluid import PressureSolveStats
+        from warp_tumbler.pressure_solver import PressureSolveStats
 
         stats = PressureSolveStats.from_host(readout["pressure_scalars"], readout["pressure_counters"])
         new = stats.unconverged_solves - self.unconverged_said

@@ -8,7 +8,7 @@ wp.config.log_level = wp.LOG_ERROR
 wp.init()
 sys.path.insert(0, "benchmarks")
 from bench_pressure import seed_grid, bed_density
-from warp_tumbler.fluid import PressureSolver, PressureOptions
+from warp_tumbler.pressure_solver import PressureOptions, PressureSolver
 from warp_tumbler.kernels import multigrid as mgk, pressure as pk
 
 F1 = wp.array(dtype=wp.float32)
