@@ -112,7 +112,7 @@ def test_a_liquid_run_recorded_before_the_coupling_key_resumes_with_the_seeds():
     scene reads as that on --resume (a direct-forcing resume would miss its checkpoint state), and a
     scene that names its coupling, or has no liquid, is read as it is."""
     from warp_tumbler.config import config_to_dict
-    from warp_tumbler.output import recorded_scene
+    from warp_tumbler.run_file import recorded_scene
 
     old = config_to_dict(liquid_scene())
     del old["liquid"]["coupling"]

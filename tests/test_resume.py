@@ -14,10 +14,11 @@ import h5py
 import numpy as np
 import pytest
 
-from warp_tumbler import output
+from warp_tumbler import run_file
 from warp_tumbler.cli import main
 from warp_tumbler.config import builtin_scene_path
-from warp_tumbler.output import RunWriter, clear_write_flags, open_run, read_checkpoint, write_flags
+from warp_tumbler.output import RunWriter
+from warp_tumbler.run_file import clear_write_flags, open_run, read_checkpoint, write_flags
 from warp_tumbler.simulation import Simulation
 
 
@@ -51,7 +52,7 @@ def assert_same_run(reference: Path, resumed: Path, *, exact: bool):
         names = sorted(set(a["snapshots"]) - {"wall_time"})
         assert names == sorted(set(b["snapshots"]) - {"wall_time"})
         pairs = [(a["snapshots"][n][:], b["snapshots"][n][:]) for n in names]
-        pairs += [(a["checkpoint"][n][()], b["checkpoint"][n][()]) for n in output.checkpoint_layout(a)]
+        pairs += [(a["checkpoint"][n][()], b["checkpoint"][n][()]) for n in run_file.checkpoint_layout(a)]
         assert len(a["snapshots/time"]) == len(b["snapshots/time"]) > 0
         for x, y in pairs:
             if exact:
@@ -138,7 +139,7 @@ def test_killed_run_keeps_its_snapshots_and_resumes(tmp_path, device):
                 np.testing.assert_array_equal(f["snapshots"][name][:count], ref["snapshots"][name][:count])
         assert read_checkpoint(f) is not None
     assert clear_write_flags(killed) and write_flags(killed) == 0  # the superblock checksum redone
-    assert output.lookup3(b"Four score and seven years ago") == 0x17770551  # Jenkins' test vector
+    assert run_file.lookup3(b"Four score and seven years ago") == 0x17770551  # Jenkins' test vector
     with h5py.File(killed, "r") as f:
         assert len(f["snapshots/time"]) == count
     assert main(["simulate", "--resume", str(killed), "--device", device, "--quiet"]) == 0

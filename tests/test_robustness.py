@@ -16,8 +16,8 @@ from dem_helpers import simulate_with_a_kick
 from warp_tumbler.cli import main
 from warp_tumbler.config import ConfigError, builtin_scene_path, config_from_dict, load_config
 from warp_tumbler.scene import fluid_grid_for
-from warp_tumbler.output import read_checkpoint
 from warp_tumbler.plan import liquid_step_limits, plan_run, runaway_speed_limit
+from warp_tumbler.run_file import read_checkpoint
 from warp_tumbler.simulation import Simulation, SimulationError
 from warp_tumbler.step_control import LIQUID_STEP_SAFETY
 

@@ -15,9 +15,9 @@ import h5py
 import numpy as np
 
 from warp_tumbler.cli import main
-from warp_tumbler.output import open_run, write_flags
+from warp_tumbler.run_file import open_run, write_flags
 
-REPAIR = "from warp_tumbler.output import clear_write_flags; clear_write_flags("
+REPAIR = "from warp_tumbler.run_file import clear_write_flags; clear_write_flags("
 
 
 def start_simulate(out, device, duration):

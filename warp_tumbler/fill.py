@@ -117,7 +117,7 @@ def start_from_file(*, path: str, snapshot: int, count: int) -> FileStart:
     """Read the start of `count` spheres from a CSV or a run file's snapshot (`snapshot`, negative
     from the end); ConfigError naming [fill] from_file (or from_snapshot) for a missing or unreadable
     file, the wrong columns or number of spheres, or values that are not finite."""
-    from warp_tumbler.output import has_hdf5_signature
+    from warp_tumbler.run_file import has_hdf5_signature
 
     label = f"[fill] from_file = {path!r}"
     file = Path(path)
@@ -165,7 +165,7 @@ def _start_from_csv(file: Path, label: str) -> FileStart:
 
 
 def _start_from_run(file: Path, snapshot: int, label: str) -> FileStart:
-    from warp_tumbler.output import RunFile, RunFileError
+    from warp_tumbler.run_file import RunFile, RunFileError
 
     try:
         with RunFile(file) as run:

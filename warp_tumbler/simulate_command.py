@@ -173,7 +173,7 @@ def check_out(out: Path, *, overwrite: bool, make_folder: bool) -> None:
     file without --overwrite or one another live process is writing, and (unless make_folder: the
     default runs/ folder or --mkdir) a folder that does not exist."""
     from warp_tumbler.errors import UserError
-    from warp_tumbler.output import live_writer
+    from warp_tumbler.run_file import live_writer
 
     if out.is_dir():
         raise UserError(f"--out {out}: is a folder; name a file in it (e.g. --out {out / 'run.h5'})")
@@ -337,7 +337,8 @@ def resume(args: argparse.Namespace, rerun_target, log_every) -> int:
 
     from warp_tumbler.config import config_from_dict, config_to_dict, load_config
     from warp_tumbler.errors import UserError
-    from warp_tumbler.output import RunFile, RunFileError, RunWriter, clear_write_flags, damaged
+    from warp_tumbler.output import RunWriter
+    from warp_tumbler.run_file import RunFile, RunFileError, clear_write_flags, damaged
     from warp_tumbler.simulation import FillInfo
 
     path = args.resume
@@ -451,7 +452,7 @@ def first_difference(a: dict, b: dict, where: str = "") -> str | None:
 
 def write_xdmf_beside(out: Path, snapshot_count: int) -> None:
     """RUN.xdmf beside the run file for ParaView; a failure is a warning (the run file is what counts)."""
-    from warp_tumbler.output import RunFileError
+    from warp_tumbler.run_file import RunFileError
     from warp_tumbler.xdmf import write_xdmf
 
     if snapshot_count == 0:

@@ -33,7 +33,7 @@ def add_cli(sub):
 
 def run_view(args: argparse.Namespace) -> int:
     from warp_tumbler.errors import UserError
-    from warp_tumbler.output import RunFile
+    from warp_tumbler.run_file import RunFile
     from warp_tumbler.viz.target import RerunTarget, check_recording_path, log_every_from, parse_rerun_target
     from warp_tumbler.xdmf import write_xdmf
 
@@ -68,7 +68,7 @@ def run_view(args: argparse.Namespace) -> int:
 def read_scene(run):
     """The LoggedScene of an open RunFile, and its number of finished snapshots."""
     from warp_tumbler.errors import UserError
-    from warp_tumbler.output import LIQUID_MIDPLANE
+    from warp_tumbler.run_file import LIQUID_MIDPLANE
     from warp_tumbler.viz.rerun_logger import LoggedScene, SliceGrid
 
     with run.reading():  # RunFileError (a UserError): not a run file, or damaged

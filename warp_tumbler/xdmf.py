@@ -1,7 +1,7 @@
 """An XDMF file beside a run file, so ParaView (and VisIt) open the HDF5 run without conversion.
 
 XDMF is a small XML file that points into the HDF5 file; nothing is copied. ``write_xdmf`` reads the
-run through output.RunFile (layout in docs/FORMAT.md) and describes every finished snapshot (the length of
+run through run_file.RunFile (layout in docs/FORMAT.md) and describes every finished snapshot (the length of
 /snapshots/time):
 
 - ``spheres``: a temporal collection, one point cloud per snapshot (Polyvertex topology), with the
@@ -25,7 +25,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from warp_tumbler.output import LIQUID_MIDPLANE, RunFile, RunFileError
+from warp_tumbler.run_file import LIQUID_MIDPLANE, RunFile, RunFileError
 
 XDMF_SUFFIX = ".xdmf"
 PARTICLE_ATTRIBUTES = (("velocity", "Vector"), ("angular_velocity", "Vector"))

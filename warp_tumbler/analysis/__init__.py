@@ -11,12 +11,12 @@ Pure numpy on the arrays of docs/FORMAT.md; the method is in docs/ANALYSIS.md.
 
 Modules: frame (canonical frame and bed-aligned coordinates), surface (free-surface fit),
 avalanches (static/dynamic angles), strip (profile, sliding box, fluxes), core (settings, result,
-pipeline), runfile (HDF5 in and out), cli (the `analyze` sub-command), synthetic (test snapshots).
+pipeline), run_data (HDF5 in and out), cli (the `analyze` sub-command), synthetic (test snapshots).
 """
 
 from warp_tumbler.analysis.command import add_cli
 from warp_tumbler.analysis.core import SEED_TABLE_1, AnalysisSettings, RunAnalysis, analyze_snapshots
-from warp_tumbler.analysis.runfile import RunData, RunFileError, read_run, write_analysis
+from warp_tumbler.analysis.run_data import RunData, RunFileError, read_run, write_analysis
 
 __all__ = ["add_cli", "analyze_snapshots", "AnalysisSettings", "RunAnalysis", "SEED_TABLE_1", "read_run",
            "write_analysis", "RunData", "RunFileError"]

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from warp_tumbler.analysis.core import AnalysisSettings, RunAnalysis, analyze_snapshots
-from warp_tumbler.analysis.runfile import RunData, RunFileError, read_run, write_analysis
+from warp_tumbler.analysis.run_data import RunData, RunFileError, read_run, write_analysis
 from warp_tumbler.errors import UserError
 
 

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from warp_tumbler.analysis.core import SEED_TABLE_1, RunAnalysis, seed_row
-from warp_tumbler.analysis.runfile import RunData
-from warp_tumbler.output import LIQUID_MIDPLANE, RunFile
+from warp_tumbler.analysis.run_data import RunData
+from warp_tumbler.run_file import LIQUID_MIDPLANE, RunFile
 
 MEDIA = ("air", "oil")
 INSTALL_HINT = "the report needs matplotlib: pip install -e '.[plot]' (or pip install matplotlib)"

@@ -18,7 +18,7 @@ import h5py
 import numpy as np
 
 from warp_tumbler.analysis.core import RunAnalysis
-from warp_tumbler.output import RunFile, RunFileError, repair_hint
+from warp_tumbler.run_file import RunFile, RunFileError, repair_hint
 
 ANALYSIS_GROUP = "analysis"
 ANALYSIS_FORMAT = "warp-tumbler-analysis"
