@@ -29,7 +29,8 @@ markers closer than the gap to a wall or a partner spread nothing (seed: nor the
 and a touching sphere keeps its motion after the contacts plus its buoyant weight. Body retraction
 ([liquid] body_retraction, seed only): the forcing sees a ball of r - delta (docs/COUPLING.md).
 
-A block is two fluid steps (the liquid states ping-pong a -> b -> a), captured once as a graph.
+A block is two fluid steps (the liquid states ping-pong a -> b -> a), captured once as a graph. The read-outs at
+snapshot slots, their checks and the checkpoint arrays are liquid_readout.py's (`LiquidReadout`).
 
 Prescribed ("kinematic") spheres, [particles] prescribed_velocity: the DEM sees them infinitely heavy
 (contacts do not move them; they must not touch a wall or each other), P3 keeps their given motion,
@@ -40,7 +41,6 @@ time is the liquid's force on the sphere (drag, tests/test_drag.py, benchmarks/b
 from __future__ import annotations
 
 import math
-import sys
 from fractions import Fraction
 
 import numpy as np
@@ -49,16 +49,16 @@ import warp as wp
 from warp_tumbler.fluid import STAGES, FluidSolver
 from warp_tumbler.fluid_grid import FaceField
 from warp_tumbler.kernels import coupling as ck
+from warp_tumbler.liquid_readout import LiquidReadout
 from warp_tumbler.immersed_boundary import ImmersedBoundary
 from warp_tumbler.dem_model import DemModel, DemState
 from warp_tumbler.scene import LiquidScene
-from warp_tumbler.errors import SimulationError
 from warp_tumbler.stepper import DEMStepper, Stepper
 
 FLUID_STEPS_PER_BLOCK = 2  # the two liquid states ping-pong
 
 
-class LiquidStepper(Stepper):
+class LiquidStepper(LiquidReadout, Stepper):
     """Advances spheres and liquid together by blocks of two fluid steps (see the module doc).
 
     The Stepper interface (stepper.py) with the liquid's read-outs, checkpoint arrays, snapshot
@@ -81,6 +81,16 @@ class LiquidStepper(Stepper):
         self.use_graph = use_graph
         self._graphs = {}  # fluid step [DEM substeps] -> its block's graph, the present one's excepted
         self.stage_span = 1.0  # the share of fluid_dt the stage being recorded advances
+        self._init_dem(liquid, record_forcing=record_forcing)
+        self._init_fluid(liquid)
+        self._init_forcing_arrays()
+        self._init_midplane()
+        # the first fluid step needs rho^n of the initial fill
+        self._initial_fields()
+
+    def _init_dem(self, liquid: LiquidScene, *, record_forcing: bool | None):
+        """The prescribed spheres' start, whether the forcing impulse is kept, and the DEM of P1."""
+        model, state = self.model, self.state
         self.prescribed, self.prescribed_velocity = liquid.prescribed, liquid.prescribed_velocity
         self.prescribed_count = liquid.prescribed_count
         self.unconverged_said = 0  # capped pressure solves already said (check_limits)
@@ -88,9 +98,13 @@ class LiquidStepper(Stepper):
         self._start_prescribed()
         self.record_forcing = self.prescribed_count > 0 if record_forcing is None else bool(record_forcing)
         # P1: the DEM adds contact forces only; gravity acts on the mixture in the liquid solve
-        self.dem = DEMStepper(liquid.contact_model, state, substeps=substeps_per_fluid_step, use_graph=False,
+        self.dem = DEMStepper(liquid.contact_model, state, substeps=self.substeps_per_fluid_step, use_graph=False,
                               gravity=(0.0, 0.0, 0.0))
 
+    def _init_fluid(self, liquid: LiquidScene):
+        """The liquid solver and its two states, the immersed boundary and the forcing's shares and
+        markers (spheres' and drum's) of the scene."""
+        model = self.model
         self.grid = liquid.grid
         self.fluid_density = liquid.fluid_density
         self.fluid_viscosity = liquid.fluid_viscosity
@@ -113,6 +127,10 @@ class LiquidStepper(Stepper):
         self.drum_forced = liquid.drum_forced
         self.drum_markers = liquid.drum_markers
         self.drum_fraction, self.drum_body_share = liquid.drum_fraction, liquid.drum_body_share
+
+    def _init_forcing_arrays(self):
+        """The forcing's face fields and the per-sphere records it keeps."""
+        model = self.model
         self.force = FaceField.zeros(self.grid, device=self.device)
         self.fluid_share = FaceField.zeros(self.grid, device=self.device)
         if self.direct:  # the markers drive every face they reach, so all of a spread lands
@@ -130,12 +148,13 @@ class LiquidStepper(Stepper):
                                if self.direct else None)
         """Direct forcing: the liquid's momentum [kg m/s] and angular momentum about the centre
         [kg m^2/s] inside each sphere after the last step, float64 (N, 2)."""
+
+    def _init_midplane(self):
+        """The mid-plane read-out's buffer and the layers it interpolates."""
         nx, ny, nz = self.grid.shape
         self.midplane = wp.zeros((ny, nx, 3), dtype=wp.float32, device=self.device)
         # the plane z = W/2: through cell centres if nz is odd, else between layers nz/2 - 1 and nz/2
         self.midplane_layers = ((nz - 1) // 2, nz // 2)
-        # the first fluid step needs rho^n of the initial fill
-        self._initial_fields()
 
     # -- prescribed spheres ---------------------------------------------------------------------------
 
@@ -477,85 +496,6 @@ class LiquidStepper(Stepper):
     def kinetic_energy(self) -> float:
         return self.dem.kinetic_energy()
 
-    # -- liquid read-outs (host, at snapshots) -------------------------------------------------------
-
-    @property
-    def fluid(self):
-        """The liquid state after a whole block (the ping-pong is back at the first one)."""
-        return self.fluid_states[0]
-
-    def midplane_velocity(self) -> np.ndarray:
-        """Cell-centred liquid velocity on z = W/2, shape (ny, nx, 3) [m/s] (host copy)."""
-        return self.enqueue_midplane_velocity().numpy().copy()
-
-    def enqueue_midplane_velocity(self) -> wp.array:
-        """Launch the mid-plane interpolation into `midplane` (ny, nx, 3) [m/s] and return it unread:
-        asynchronous snapshots copy it out on the device's stream."""
-        u, v, w = self.fluid.velocity.components
-        nx, ny, nz = self.grid.shape
-        wp.launch(ck.midplane_velocity, dim=(ny, nx), device=self.device,
-                  inputs=[u, v, w, *self.midplane_layers], outputs=[self.midplane])
-        return self.midplane
-
-    def midplane_origin(self) -> np.ndarray:
-        """Position of plane entry [0, 0] [m] (the cell centre of column i = 0, row j = 0, at z = W/2)."""
-        g = self.grid
-        return np.array([g.origin[0] + 0.5 * g.spacing, g.origin[1] + 0.5 * g.spacing, 0.5 * self.scene.drum_width])
-
-    def grid_momentum(self) -> np.ndarray:
-        """Total momentum of the mixture on the grid, sum over faces of rho_face u h^3 [kg m/s] (host;
-        for tests: the spheres' momentum is the part of it inside them)."""
-        rho = self.fluid.density.numpy().astype(np.float64)
-        h3 = self.grid.spacing**3
-        total = np.zeros(3)
-        for axis, comp in enumerate(self.fluid.velocity.components):
-            u = comp.numpy().astype(np.float64)
-            pad = [(1, 1) if a == axis else (0, 0) for a in range(3)]
-            r = np.pad(rho, pad, mode="edge")
-            sl_lo = [slice(None)] * 3
-            sl_hi = [slice(None)] * 3
-            sl_lo[axis] = slice(0, -1)
-            sl_hi[axis] = slice(1, None)
-            face_rho = 0.5 * (r[tuple(sl_lo)] + r[tuple(sl_hi)])
-            total[axis] = float(np.sum(face_rho * u)) * h3
-        return total
-
-    def pressure_stats(self):
-        return self.solver.pressure.stats()
-
-    def readout_arrays(self) -> tuple[dict, dict]:
-        """Every slot: the sticky stability record (the flags); recorded slots: the mid-plane and the
-        pressure solver's scalars and counters (the last solve's statistics). Copied on the stream;
-        read with fluid.StabilityReport.from_host / PressureSolveStats.from_host."""
-        record = self.solver.record_arrays()
-        return ({"stability_record": record["stability_record"]},
-                {"midplane": self.midplane, **{name: record[name] for name in ("pressure_scalars", "pressure_counters")}})
-
-    def enqueue_recorded_readout(self):
-        self.enqueue_midplane_velocity()
-
-    def reset_peak_rate(self):
-        """Start the record of the smallest limit anew (live step control, once per slot)."""
-        self.solver.reset_peak_rate()
-
-    def midplane_geometry(self) -> tuple:
-        nx, ny, _ = self.grid.shape
-        return ny, nx, self.midplane_origin(), self.grid.spacing
-
-    def snapshot_values(self, readout: dict) -> dict:
-        from warp_tumbler.fluid import StabilityReport
-        from warp_tumbler.pressure_solver import PressureSolveStats
-
-        stats = PressureSolveStats.from_host(readout["pressure_scalars"], readout["pressure_counters"])
-        return dict(liquid_velocity_midplane=readout["midplane"], pressure_iterations=stats.iterations,
-                    pressure_residual=stats.relative_residual, pressure_unconverged_solves=stats.unconverged_solves,
-                    fluid_worst_step_ratio=StabilityReport.from_host(readout["stability_record"]).worst_ratio)
-
-    def metadata(self) -> dict:
-        g = self.grid
-        return {"liquid_density": self.fluid_density, "liquid_viscosity": self.fluid_viscosity,
-                "grid_shape": np.asarray(g.shape), "grid_spacing": g.spacing, "grid_origin": np.asarray(g.origin)}
-
     def start_run(self):
         self.reset_liquid()  # liquid at rest around the settled bed
 
@@ -563,114 +503,6 @@ class LiquidStepper(Stepper):
         if retimed:  # an AB2 history belongs to the old step: the first step is forward Euler
             self.fluid.has_tendency.zero_()
         self.unconverged_said = self.pressure_stats().unconverged_solves  # counted (and said) by the earlier run
-
-    # -- checks (a slot's read-out) ------------------------------------------------------------------
-
-    def nonfinite_locations(self, readout: dict) -> list[str]:
-        from warp_tumbler.fluid import StabilityReport
-
-        report = StabilityReport.from_host(readout["stability_record"])
-        return [self._locate_nonfinite_liquid()] if report.nonfinite_checks else []
-
-    def check_limits(self, readout: dict, during: str):
-        """Capped pressure solves ([liquid] pressure_unconverged), then the fluid step's explicit
-        limits: SimulationError, with the shorter step to go on with where one would do."""
-        from warp_tumbler.fluid import FluidStabilityError, StabilityReport
-        from warp_tumbler.step_control import LIQUID_STEP_SAFETY
-
-        if "pressure_counters" in readout:
-            self._check_pressure_solves(during, readout)
-        if not StabilityReport.from_host(readout["stability_record"]).violations:
-            return
-        try:
-            self.solver.raise_if_unstable()
-        except FluidStabilityError as e:
-            # the sticky worst dt/limit (of the report that tripped) says how much shorter the step had to be
-            worst = e.report.worst_ratio
-            hint, shorter = "", None
-            if math.isfinite(worst) and worst > 1.0:
-                # the stepper's step: a live one's is no longer the plan's first
-                shorter = LIQUID_STEP_SAFETY * self.fluid_dt / worst
-                hint = (f" to {shorter:.3g} s or less ({LIQUID_STEP_SAFETY} of "
-                        f"the step the worst check allowed; the flow may grow faster still)")
-            raise SimulationError(f"while {during}: {e}; lower [liquid] time_step{hint}",
-                                  fluid_time_step=shorter) from None
-
-    def _check_pressure_solves(self, during: str, readout: dict):
-        """[liquid] pressure_unconverged: solves that stopped at the iteration cap since the last check
-        stop the run or are said on stderr (the counter is sticky on the device; the run file keeps it
-        per snapshot)."""
-        from warp_tumbler.pressure_solver import PressureSolveStats
-
-        stats = PressureSolveStats.from_host(readout["pressure_scalars"], readout["pressure_counters"])
-        new = stats.unconverged_solves - self.unconverged_said
-        if new <= 0:
-            return
-        self.unconverged_said = stats.unconverged_solves
-        options = self.solver.model.pressure
-        message = (f"{new} pressure solve(s) stopped at [liquid] pressure_max_iterations = "
-                   f"{options.max_iterations} above pressure_tolerance = {options.tolerance:g} while "
-                   f"{during} ({stats.unconverged_solves} in all; the last ended at a relative residual of "
-                   f"{stats.relative_residual:.3g})")
-        if self.scene.pressure_unconverged == "stop":
-            raise SimulationError(message + "; raise pressure_max_iterations or lower the fluid step "
-                                  "([liquid] pressure_unconverged = \"stop\")")
-        print("warning: " + message, file=sys.stderr, flush=True)
-
-    def _locate_nonfinite_liquid(self) -> str:
-        grid = self.grid
-        h, origin = grid.spacing, np.asarray(grid.origin)
-        for state in self.fluid_states:
-            fields = {f"velocity_{a}": c for a, c in zip("xyz", state.velocity.components)}
-            fields.update(density=state.density, viscosity=state.viscosity, pressure=state.pressure)
-            for name, array in fields.items():
-                values = array.numpy()
-                bad = np.argwhere(~np.isfinite(values))
-                if bad.size:
-                    index = bad[0]
-                    # a face sits on the lower cell boundary along its own axis, at centres along the others
-                    offset = np.full(3, 0.5)
-                    if name.startswith("velocity"):
-                        offset["xyz".index(name[-1])] = 0.0
-                    where = origin + h * (index + offset)
-                    kind = "face" if name.startswith("velocity") else "cell"
-                    return (f"{len(bad)} value(s) of liquid {name}, the first at {kind} "
-                            f"{tuple(int(c) for c in index)}, at {_point(where)} m")
-        return "the liquid (flagged by a step, not in the current fields)"
-
-    def checkpoint_arrays(self) -> dict:
-        """The DEM's share and, under "liquid/", the liquid's (docs/FORMAT.md)."""
-        return {**self.dem.state_arrays(), **{f"liquid/{name}": a for name, a in self.liquid_arrays().items()}}
-
-    def liquid_arrays(self) -> dict:
-        """name -> device array of the liquid's share of a checkpoint: the fluid state after a whole
-        block (the other ping-pong state is rebuilt from it within the next step), the solver's
-        carried records, and any per-sphere record kept across steps."""
-        fluid = self.fluid
-        arrays = {f"velocity_{axis}": c for axis, c in zip("xyz", fluid.velocity.components)}
-        for name in ("pressure", "pressure_increment", "density", "viscosity", "has_tendency"):
-            arrays[name] = getattr(fluid, name)
-        if fluid.tendency is not None:
-            arrays.update({f"tendency_{axis}": c for axis, c in zip("xyz", fluid.tendency.components)})
-        arrays.update(self.solver.record_arrays())
-        for name in ("forcing_impulse", "forcing_angular_impulse", "inner_momentum"):
-            if getattr(self, name, None) is not None:
-                arrays[name] = getattr(self, name)
-        return arrays
-
-    def hydrodynamic_impulse(self) -> tuple[np.ndarray, np.ndarray]:
-        """(impulse [N s], angular impulse about the centre [N m s]) the liquid gave each sphere since
-        the liquid was reset, shape (N, 3) each, float64 (host): minus what the spheres' forcing gave
-        the grid, all parts. For a sphere at constant velocity (prescribed) the momentum inside it
-        does not change, so this over a time interval is the mean hydrodynamic force on it (seed, with
-        gravity: it also holds the sphere's weight; direct forcing: the liquid's force alone, with
-        the change of the liquid's momentum inside). Needs record_forcing."""
-        return (-self.forcing_impulse.numpy().sum(axis=1).astype(np.float64),
-                -self.forcing_angular_impulse.numpy().sum(axis=1).astype(np.float64))
-
-
-def _point(x) -> str:
-    return "(" + ", ".join(f"{float(c):.4g}" for c in x) + ")"
 
 
 def substep_multiple(time_scheme: str) -> int:
