@@ -232,75 +232,24 @@ def record(sim, writer, logger, rerun_target, *, out: Path, quiet: bool, device:
     """Settle (a fresh run), then run to the end writing snapshots and checkpoints; the file is
     closed with the run's status whatever happens. async_readout: Simulation.run's (the writer uses
     the snapshot dict alone)."""
-    import warp as wp
-
-    from warp_tumbler.callbacks import Checkpointer, OnSnapshot, ProgressReport
     from warp_tumbler.progress import Progress
     from warp_tumbler.simulation import SimulationError
 
-    cfg, plan = sim.cfg, sim.plan
     progress = Progress(enabled=not quiet)
     start = time.perf_counter()
     status = "failed: before the first snapshot"
-    for note in plan.notes:
+    for note in sim.plan.notes:
         warn(note)
     try:
         if not quiet:
-            where = (f"resuming at t = {sim.stepper.time():.4g} s (snapshot slot {sim.snapshot_index} of "
-                     f"{plan.last_snapshot}) in" if resumed else "->")
-            liquid = f", fluid dt = {plan.fluid_dt:.3e} s" if cfg.is_liquid else ""
-            if plan.live:
-                liquid = (f", fluid dt live from {plan.fluid_dt:.3e} s up to "
-                          f"{plan.max_substeps_per_fluid_step * plan.dt:.3e} s")
-            print(f"warp-tumbler: {cfg.scene.name} on {device} ({wp.get_device(device).name}): "
-                  f"{cfg.particles.count} spheres, dt = {plan.dt:.3e} s (contact time / "
-                  f"{plan.contact_time / plan.dt:.1f}){liquid}, {plan.snapshot_count} snapshots every "
-                  f"{plan.snapshot_interval:.4g} s to t = {plan.last_snapshot * plan.snapshot_interval:.4g} s "
-                  f"{where} {out}",
-                  file=sys.stderr)
+            announce(sim, out=out, device=device, resumed=resumed)
         if not resumed:
-            meta = sim.static_metadata()
-            writer.write_scene(meta["scene"], toml=cfg.toml_text, resolved=meta["resolved"], source=cfg.source,
-                               device_name=f"{device} ({wp.get_device(device).name})")
-            writer.write_particles(radius=sim.model.particle_radius.numpy(), mass=sim.model.particle_mass_host,
-                                   inertia=sim.model.particle_inertia_host, count=cfg.particles.count,
-                                   density=cfg.particles.density)
-            fill = sim.settle(progress)
-            if progress.enabled and progress.tty:
-                print(file=sys.stderr)
-            if not fill.settled and cfg.fill.settle:
-                warn(f"the bed did not settle within [fill] settle_time_max = {cfg.fill.settle_time_max} s "
-                     f"(rms speed {fill.rms_speed:.2e} m/s); running anyway")
-            writer.write_fill(settled=fill.settled, settle_time=fill.settle_time, rms_speed=fill.rms_speed,
-                              seed=fill.seed)
-            writer.start_checkpoint(sim.checkpoint_fields())
-            writer.start_snapshots(sim.snapshot_fields())
-        def write_checkpoint(progress_record):
-            writer.write_checkpoint(sim.checkpoint_values(),
-                                    progress={**progress_record, "snapshot_count": writer.snapshot_count})
-
-        # the writer and the viewer use the snapshot dict alone; the file first: logging never costs a snapshot
-        callbacks = [OnSnapshot(writer.write_snapshot, reads_device=False)]
-        if logger is not None:
-            callbacks.append(OnSnapshot(logger.on_snapshot, reads_device=False))
-        callbacks += [Checkpointer(write_checkpoint), ProgressReport(progress)]
-        sim.run(callbacks=callbacks, async_readout=async_readout)
+            write_start(sim, writer, progress, device=device)
+        sim.run(callbacks=run_callbacks(sim, writer, logger, progress), async_readout=async_readout)
         status = "complete"
     except SimulationError as e:
         status = f"failed: {e}"
-        kept = ("no checkpoint was written" if writer.checkpoint_time is None else
-                f"the last checkpoint, at t = {writer.checkpoint_time:.4g} s, is kept")
-        can_go_on = e.fluid_time_step is not None and writer.checkpoint_time is not None
-        if can_go_on and cfg.liquid.adapt_time_step:  # a fluid-step stop: the scene is liquid
-            warn(f"{e}; going on from the checkpoint at t = {writer.checkpoint_time:.4g} s at a fluid step of "
-                 f"{e.fluid_time_step:.3g} s ([liquid] adapt_time_step = true)")
-            raise GoOnAtShorterStep(out, e.fluid_time_step) from None
-        go_on = ""
-        if can_go_on:
-            go_on = (f"; to go on from it at a shorter fluid step: warp-tumbler simulate --resume {out} "
-                     f"--fluid-time-step {e.fluid_time_step:.3g}")
-        print(f"warp-tumbler simulate: error: {e} (snapshots so far kept in {out}; {kept}{go_on})", file=sys.stderr)
-        return 1
+        return report_failure(e, sim, writer, out=out)  # or GoOnAtShorterStep
     except KeyboardInterrupt:
         status = "interrupted"  # the last periodic checkpoint stands: the state is between slots now
         raise
@@ -317,45 +266,153 @@ def record(sim, writer, logger, rerun_target, *, out: Path, quiet: bool, device:
               f"while the run wrote it): its {writer.snapshot_count} snapshots are not there", file=sys.stderr)
         return 1
     if not quiet:
-        here = time.perf_counter() - start  # this command's share of `wall` (a resumed run counts on)
-        rate = sim.substeps_done / wall
-        took = (f"{here:.1f} s wall in this command ({wall:.1f} s over the whole run, the earlier commands "
-                f"included)" if resumed else f"{wall:.1f} s wall")
-        print(f"warp-tumbler: done in {took}, {sim.substeps_done} substeps since the fill ({rate:.3g}/s), "
-              f"{writer.snapshot_count} snapshots in {out}", file=sys.stderr)
-        if logger is not None:
-            print(f"warp-tumbler: Rerun: {logger.logged_count} snapshots logged in {logger.log_seconds:.2f} s "
-                  f"({100.0 * logger.log_seconds / here:.1f}% of the wall time), {rerun_target.describe()}",
-                  file=sys.stderr)
+        report_done(sim, writer, logger, rerun_target, out=out, here=time.perf_counter() - start, wall=wall,
+                    resumed=resumed)
     return 0
+
+
+def announce(sim, *, out: Path, device: str, resumed: bool) -> None:
+    """The run's one line on stderr before it starts: scene, device, steps, snapshots, file."""
+    import warp as wp
+
+    cfg, plan = sim.cfg, sim.plan
+    where = (f"resuming at t = {sim.stepper.time():.4g} s (snapshot slot {sim.snapshot_index} of "
+             f"{plan.last_snapshot}) in" if resumed else "->")
+    liquid = f", fluid dt = {plan.fluid_dt:.3e} s" if cfg.is_liquid else ""
+    if plan.live:
+        liquid = (f", fluid dt live from {plan.fluid_dt:.3e} s up to "
+                  f"{plan.max_substeps_per_fluid_step * plan.dt:.3e} s")
+    print(f"warp-tumbler: {cfg.scene.name} on {device} ({wp.get_device(device).name}): "
+          f"{cfg.particles.count} spheres, dt = {plan.dt:.3e} s (contact time / "
+          f"{plan.contact_time / plan.dt:.1f}){liquid}, {plan.snapshot_count} snapshots every "
+          f"{plan.snapshot_interval:.4g} s to t = {plan.last_snapshot * plan.snapshot_interval:.4g} s "
+          f"{where} {out}",
+          file=sys.stderr)
+
+
+def write_start(sim, writer, progress, *, device: str) -> None:
+    """A fresh run's static groups (scene, particles), the fill settled and recorded, then the
+    checkpoint copies and the growing snapshot datasets."""
+    import warp as wp
+
+    cfg = sim.cfg
+    meta = sim.static_metadata()
+    writer.write_scene(meta["scene"], toml=cfg.toml_text, resolved=meta["resolved"], source=cfg.source,
+                       device_name=f"{device} ({wp.get_device(device).name})")
+    writer.write_particles(radius=sim.model.particle_radius.numpy(), mass=sim.model.particle_mass_host,
+                           inertia=sim.model.particle_inertia_host, count=cfg.particles.count,
+                           density=cfg.particles.density)
+    fill = sim.settle(progress)
+    if progress.enabled and progress.tty:
+        print(file=sys.stderr)
+    if not fill.settled and cfg.fill.settle:
+        warn(f"the bed did not settle within [fill] settle_time_max = {cfg.fill.settle_time_max} s "
+             f"(rms speed {fill.rms_speed:.2e} m/s); running anyway")
+    writer.write_fill(settled=fill.settled, settle_time=fill.settle_time, rms_speed=fill.rms_speed,
+                      seed=fill.seed)
+    writer.start_checkpoint(sim.checkpoint_fields())
+    writer.start_snapshots(sim.snapshot_fields())
+
+
+def run_callbacks(sim, writer, logger, progress) -> list:
+    """What the run loop calls at slots: the file's snapshot, the viewer's, checkpoints, progress."""
+    from warp_tumbler.callbacks import Checkpointer, OnSnapshot, ProgressReport
+
+    def write_checkpoint(progress_record):
+        writer.write_checkpoint(sim.checkpoint_values(),
+                                progress={**progress_record, "snapshot_count": writer.snapshot_count})
+
+    # the writer and the viewer use the snapshot dict alone; the file first: logging never costs a snapshot
+    callbacks = [OnSnapshot(writer.write_snapshot, reads_device=False)]
+    if logger is not None:
+        callbacks.append(OnSnapshot(logger.on_snapshot, reads_device=False))
+    callbacks += [Checkpointer(write_checkpoint), ProgressReport(progress)]
+    return callbacks
+
+
+def report_failure(e, sim, writer, *, out: Path) -> int:
+    """A run stopped by a SimulationError: GoOnAtShorterStep where [liquid] adapt_time_step goes on
+    from the last checkpoint by itself, else the error on stderr (with how to go on) and 1."""
+    kept = ("no checkpoint was written" if writer.checkpoint_time is None else
+            f"the last checkpoint, at t = {writer.checkpoint_time:.4g} s, is kept")
+    can_go_on = e.fluid_time_step is not None and writer.checkpoint_time is not None
+    if can_go_on and sim.cfg.liquid.adapt_time_step:  # a fluid-step stop: the scene is liquid
+        warn(f"{e}; going on from the checkpoint at t = {writer.checkpoint_time:.4g} s at a fluid step of "
+             f"{e.fluid_time_step:.3g} s ([liquid] adapt_time_step = true)")
+        raise GoOnAtShorterStep(out, e.fluid_time_step) from None
+    go_on = ""
+    if can_go_on:
+        go_on = (f"; to go on from it at a shorter fluid step: warp-tumbler simulate --resume {out} "
+                 f"--fluid-time-step {e.fluid_time_step:.3g}")
+    print(f"warp-tumbler simulate: error: {e} (snapshots so far kept in {out}; {kept}{go_on})", file=sys.stderr)
+    return 1
+
+
+def report_done(sim, writer, logger, rerun_target, *, out: Path, here: float, wall: float, resumed: bool) -> None:
+    """The finished run's lines on stderr; here: this command's wall time [s], wall: the run's."""
+    rate = sim.substeps_done / wall
+    took = (f"{here:.1f} s wall in this command ({wall:.1f} s over the whole run, the earlier commands "
+            f"included)" if resumed else f"{wall:.1f} s wall")
+    print(f"warp-tumbler: done in {took}, {sim.substeps_done} substeps since the fill ({rate:.3g}/s), "
+          f"{writer.snapshot_count} snapshots in {out}", file=sys.stderr)
+    if logger is not None:
+        print(f"warp-tumbler: Rerun: {logger.logged_count} snapshots logged in {logger.log_seconds:.2f} s "
+              f"({100.0 * logger.log_seconds / here:.1f}% of the wall time), {rerun_target.describe()}",
+              file=sys.stderr)
 
 
 def resume(args: argparse.Namespace, rerun_target, log_every) -> int:
     """simulate --resume RUN.h5: the run's scene from the file, the state from its newest complete
     checkpoint, snapshots after it dropped and computed again, then on to the end in the same file."""
-    import numpy as np
-
-    from warp_tumbler.config import config_from_dict, config_to_dict, load_config
     from warp_tumbler.errors import UserError
-    from warp_tumbler.output import RunWriter
-    from warp_tumbler.run_file import RunFile, RunFileError, clear_write_flags, damaged
-    from warp_tumbler.simulation import FillInfo
+    from warp_tumbler.run_file import RunFile, RunFileError
 
     path = args.resume
     label = f"--resume {path}"
+    check_resume_options(args, label)
+    try:
+        point = RunFile.resume_point(path)
+    except RunFileError as e:
+        raise UserError(f"--resume {e}") from None
+    cfg, changes, checkpoint_step, changed = resumed_config(args, point, label)
+    # a checkpoint written before the last change (a retimed run stopped before its next checkpoint)
+    # was written at the earlier step too: retimed either way
+    retimed = cfg.is_liquid and cfg.liquid.time_step != checkpoint_step
+    device = pick_device(args.device)
+    # a deterministic run stays so when resumed (the same kernels, so the same bits on the same device)
+    apply_determinism(args.deterministic or point.attrs.get("deterministic") == "run_to_run")
+    sim = restored_simulation(cfg, point, label, device=device, use_graph=not args.no_graph, retimed=retimed)
+    progress = point.progress
+    scene_attrs = (retimed_scene_attrs(sim, changes, checkpoint_step, float(progress["time"]))
+                   if changed or retimed else None)
+    logger = open_logger(sim, rerun_target, log_every)
+    writer = reopen_writer(path, progress, label, device=device, scene_attrs=scene_attrs)
+    return record(sim, writer, logger, rerun_target, out=path, quiet=args.quiet, device=device, resumed=True,
+                  async_readout=args.readout == "async")
+
+
+def check_resume_options(args: argparse.Namespace, label: str) -> None:
+    """UserError for an option --resume cannot take (the run keeps its file and scene), or no file."""
+    from warp_tumbler.errors import UserError
+
     for option, given in (("--out", args.out is not None), ("--overwrite", args.overwrite),
                           ("--duration", args.duration is not None), ("--start-from", args.start_from is not None),
                           ("--start-snapshot", args.start_snapshot is not None)):
         if given:
             raise UserError(f"{label}: {option} cannot be given with --resume (the run keeps its file and scene)")
-    if not path.exists():
+    if not args.resume.exists():
         raise UserError(f"{label}: no such file")
-    try:
-        point = RunFile.resume_point(path)
-    except RunFileError as e:
-        raise UserError(f"--resume {e}") from None
-    attrs, scene, progress, fill = point.attrs, point.scene, point.progress, point.fill
-    cfg = config_from_dict(point.resolved, source=str(scene.get("source", path)),
+
+
+def resumed_config(args: argparse.Namespace, point, label: str) -> tuple:
+    """(cfg, time_step_changes, the [liquid] time_step of the checkpoint, whether --fluid-time-step
+    changed the step) of a run to resume: its recorded scene, checked against a scene file given with
+    it, at the step --fluid-time-step gives."""
+    from warp_tumbler.config import config_from_dict, config_to_dict, load_config
+    from warp_tumbler.errors import UserError
+
+    scene, progress = point.scene, point.progress
+    cfg = config_from_dict(point.resolved, source=str(scene.get("source", point.path)),
                            toml_text=str(scene.get("toml", "")))
     if args.config is not None:
         given = config_to_dict(load_config(args.config))
@@ -371,13 +428,18 @@ def resume(args: argparse.Namespace, rerun_target, log_every) -> int:
         retimed_cfg = with_fluid_time_step(cfg, args.fluid_time_step)
         changed = retimed_cfg.liquid.time_step != cfg.liquid.time_step
         cfg = retimed_cfg
-    # a checkpoint written before the last change (a retimed run stopped before its next checkpoint)
-    # was written at the earlier step too: retimed either way
-    retimed = cfg.is_liquid and cfg.liquid.time_step != checkpoint_step
-    device = pick_device(args.device)
-    # a deterministic run stays so when resumed (the same kernels, so the same bits on the same device)
-    apply_determinism(args.deterministic or attrs.get("deterministic") == "run_to_run")
-    sim = build_simulation(cfg, device=device, use_graph=not args.no_graph)
+    return cfg, changes, checkpoint_step, changed
+
+
+def restored_simulation(cfg, point, label: str, *, device: str, use_graph: bool, retimed: bool):
+    """The Simulation of the resumed scene with the checkpoint's state put back; UserError where the
+    start file or the checkpoint's arrays no longer fit the scene."""
+    from warp_tumbler.errors import UserError
+    from warp_tumbler.run_file import RunFileError
+    from warp_tumbler.simulation import FillInfo
+
+    scene, fill = point.scene, point.fill
+    sim = build_simulation(cfg, device=device, use_graph=use_graph)
     if cfg.fill.from_file is not None and sim.speed_limit != float(scene.get("speed_limit", sim.speed_limit)):
         # the start sets the runaway speed (its speeds and overlaps): a changed file would change the run
         raise UserError(f"{label}: [fill] from_file = {cfg.fill.from_file!r} differs from the file the run started "
@@ -388,17 +450,24 @@ def resume(args: argparse.Namespace, rerun_target, log_every) -> int:
         raise UserError(f"--resume {e}") from None
     fill_info = FillInfo(settled=bool(fill["settled"]), settle_time=float(fill["settle_time"]),
                          rms_speed=float(fill["rms_speed"]), seed=int(fill["seed"]))
-    sim.restore(point.values, progress, fill_info, retimed=retimed)
-    scene_attrs = (retimed_scene_attrs(sim, changes, checkpoint_step, float(progress["time"]))
-                   if changed or retimed else None)
-    logger = open_logger(sim, rerun_target, log_every)
+    sim.restore(point.values, point.progress, fill_info, retimed=retimed)
+    return sim
+
+
+def reopen_writer(path: Path, progress: dict, label: str, *, device: str, scene_attrs: dict | None):
+    """RunWriter.reopen of the run file after its checkpoint, a killed writer's flags cleared first."""
+    import numpy as np
     import warp as wp
+
+    from warp_tumbler.errors import UserError
+    from warp_tumbler.output import RunWriter
+    from warp_tumbler.run_file import clear_write_flags, damaged
 
     stamp = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     try:
         clear_write_flags(path)  # a killed writer left them: HDF5 would refuse to append
-        writer = RunWriter.reopen(path, snapshot_count=int(progress["snapshot_count"]),
-                                  checkpoint_time=float(progress["time"]), attrs={
+        return RunWriter.reopen(path, snapshot_count=int(progress["snapshot_count"]),
+                                checkpoint_time=float(progress["time"]), attrs={
             "pid": np.int64(os.getpid()),
             "resumed": f"{stamp} on {device} ({wp.get_device(device).name}) at t = {progress['time']:.6g} s: "
                        + " ".join(sys.argv)}, scene_attrs=scene_attrs)
@@ -406,8 +475,6 @@ def resume(args: argparse.Namespace, rerun_target, log_every) -> int:
         raise UserError(f"--resume {damaged(path, e)}") from None
     except OSError as e:
         raise UserError(f"{label}: cannot append to it ({e})") from None
-    return record(sim, writer, logger, rerun_target, out=path, quiet=args.quiet, device=device, resumed=True,
-                  async_readout=args.readout == "async")
 
 
 def step_at(changes: list, time: float, latest: float) -> float:
