@@ -184,13 +184,26 @@ def run_bounce(case: GondretCase, setup: BounceSetup, *, device: str) -> BounceR
     start = np.array([[0.0, 0.0, r + setup.start_gap * d]])
     sim = Simulation(cfg, device=device, position=start, velocity=np.array([[0.0, 0.0, -u]]))
     sim.settle()  # no settling: t = 0, liquid at rest around the sphere
+    clock = wallclock.perf_counter()
+    times, gaps, speeds, touched_at, t = bounce_trace(sim, case, setup)
+    sim.check_flags(during="the bounce")
+    wall = wallclock.perf_counter() - clock
+    return bounce_result(sim, case, setup, times=times, gaps=gaps, speeds=speeds, touched_at=touched_at,
+                         simulated_time=t, wall_time=wall)
+
+
+def bounce_trace(sim, case: GondretCase, setup: BounceSetup) -> tuple[list, list, list, list, float]:
+    """Drive the sphere at U towards the wall until the release height, then let it go and record
+    (times [s], gaps [m], vertical velocities [m/s], touching or not) once per block, until the
+    rebound's apex, its leaving the wall's neighbourhood, or the time after contact or free fall
+    is up; last the simulated time reached [s]."""
+    d, r, u = case.diameter, 0.5 * case.diameter, case.impact_speed
     stepper, state = sim.stepper, sim.state
     drive = np.array([[0.0, 0.0, -u]], dtype=np.float32)
     release_height = r + setup.release_gap * d
     free_until = None
     first_contact = None
     times, gaps, speeds, touched_at = [], [], [], []
-    clock = wallclock.perf_counter()
     t = 0.0
     released = False
     blocks = 0
@@ -225,8 +238,13 @@ def run_bounce(case: GondretCase, setup: BounceSetup, *, device: str) -> BounceR
                 break
         if t >= free_until:
             break
-    sim.check_flags(during="the bounce")
-    wall = wallclock.perf_counter() - clock
+    return times, gaps, speeds, touched_at, t
+
+
+def bounce_result(sim, case: GondretCase, setup: BounceSetup, *, times: list, gaps: list, speeds: list,
+                  touched_at: list, simulated_time: float, wall_time: float) -> BounceResult:
+    """The bounce's speeds read from its trace (bounce_trace)."""
+    d = case.diameter
     time_, gap, velocity = np.array(times), np.array(gaps), np.array(speeds)
     first_touch = int(np.argmax(touched_at)) if any(touched_at) else len(times)
     impact_speed = float(max(-velocity[: first_touch + 1].min(), 0.0))
@@ -246,7 +264,8 @@ def run_bounce(case: GondretCase, setup: BounceSetup, *, device: str) -> BounceR
         speed_at_two_cells=speed_at_two_cells,
         stokes=stokes_number(particle_density=STEEL_DENSITY, speed=impact_speed, diameter=d, viscosity=case.viscosity),
         touched=bool(any(touched_at)), rebound_gap=rebound_gap, fluid_dt=sim.plan.fluid_dt, dem_dt=sim.plan.dt,
-        grid_shape=tuple(stepper.grid.shape), simulated_time=t, wall_time=wall, time=time_, gap=gap, velocity=velocity)
+        grid_shape=tuple(sim.stepper.grid.shape), simulated_time=simulated_time, wall_time=wall_time, time=time_,
+        gap=gap, velocity=velocity)
 
 
 def speed_at_gap_after_contact(gap: np.ndarray, velocity: np.ndarray, touched: np.ndarray, first_touch: int,
