@@ -8,7 +8,7 @@ import pytest
 
 from test_liquid import liquid_scene
 from warp_tumbler.config import ConfigError
-from warp_tumbler.settling import TEN_CATE_CASES, settle_in_container
+from warp_tumbler.settling import RELEASE_HEIGHT, TEN_CATE_CASES, settle_in_container, settling_container_scene
 from warp_tumbler.simulation import Simulation
 
 
@@ -105,6 +105,29 @@ def test_rk3_settling_speed_barely_moves_with_a_four_times_larger_step(device):
     box, drum = runs[0.16, "box"]["grid"], runs[0.16, "drum"]["grid"]
     assert box[2] == drum[2] and box[0] < drum[0]  # the same h; the box has no margin around the drum
     assert 0.0 < speeds[0.16, "box"] / speeds[0.16, "drum"] - 1.0 < 0.05, speeds
+
+
+def test_rk3_first_stages_solved_looser_keep_the_answer_for_fewer_iterations(device):
+    """[liquid] pressure_stage_tolerance: RK3's first two pressure solves to 1e-2, the last to
+    pressure_tolerance (1e-4 here), so each step still ends as divergence-free. E3 at d/h 4,
+    nu dt/h^2 0.16: the speed 0.18 s after release moves by less than 1e-4 of itself (measured
+    4e-5) and a step takes fewer pressure iterations (measured 14.7 -> 10.4 per step)."""
+    case = TEN_CATE_CASES["E3"]
+    results = {}
+    for stage_tolerance in (None, 1e-2):
+        liquid = {"time_scheme": "rk3", "cfl_number": 1.7, "pressure_tolerance": 1e-4,
+                  **({"pressure_stage_tolerance": stage_tolerance} if stage_tolerance else {})}
+        cfg = settling_container_scene(case, cells_per_diameter=4.0, viscous_number=0.16, duration=0.2, liquid=liquid)
+        sim = Simulation(cfg, device=device, position=np.array([[0.0, 0.0, RELEASE_HEIGHT]]))
+        sim.settle()
+        times, speeds = [], []
+        sim.run(on_snapshot=lambda s: (times.append(float(s["time"])), speeds.append(float(-s["velocity"][0, 2]))))
+        steps = round(times[-1] / sim.plan.fluid_dt)
+        results[stage_tolerance] = (float(np.interp(0.18, times, speeds)), sim.stepper.pressure_stats().total_iterations / steps)
+    (speed, iterations), (loose_speed, loose_iterations) = results[None], results[1e-2]
+    assert speed > 0.3 * case.peak_speed
+    assert abs(loose_speed / speed - 1.0) < 1e-4, results
+    assert loose_iterations < 0.85 * iterations, results
 
 
 def test_a_liquid_run_recorded_before_the_coupling_key_resumes_with_the_seeds():

@@ -229,6 +229,11 @@ class LiquidConfig:
                                                          "the Courant number (RK3's stability needs C <= sqrt(3))")
     pressure_method: str = param("multigrid", choices=("multigrid", "jacobi"), doc="CG preconditioner")
     pressure_tolerance: float = param(1.0e-6, gt=0.0, lt=1.0, doc="relative residual of the pressure solve")
+    pressure_stage_tolerance: float | None = param(None, gt=0.0, lt=1.0,
+                                                   doc="time_scheme = \"rk3\": the relative residual of the "
+                                                       "pressure solves of the first two stages (the last stage's "
+                                                       "keeps pressure_tolerance, so every step ends as "
+                                                       "divergence-free); default: pressure_tolerance")
     pressure_max_iterations: int = param(500, ge=1, le=100_000)
     pressure_unconverged: str = param("warn", choices=("warn", "stop"),
                                       doc="a pressure solve that stops at pressure_max_iterations above the "
@@ -500,6 +505,9 @@ def _check_scene(cfg: Config) -> None:
     if cfg.liquid is not None and cfg.liquid.step_control == "live" and cfg.liquid.time_scheme == "ab2":
         raise ConfigError("[liquid] step_control = \"live\": needs time_scheme = \"euler\" or \"rk3\" (AB2's "
                           "extrapolation assumes equal steps)")
+    if cfg.liquid is not None and cfg.liquid.pressure_stage_tolerance is not None and cfg.liquid.time_scheme != "rk3":
+        raise ConfigError(f"[liquid] pressure_stage_tolerance = {cfg.liquid.pressure_stage_tolerance!r}: needs "
+                          f"time_scheme = \"rk3\" (\"{cfg.liquid.time_scheme}\" has one stage per step)")
     if cfg.liquid is not None and cfg.liquid.time_scheme == "rk3" and not cfg.liquid.direct_forcing:
         raise ConfigError("[liquid] time_scheme = \"rk3\": needs coupling = \"direct\" (the seed's volume forcing and "
                           "rigid fit are a one-stage scheme)")

@@ -281,10 +281,11 @@ class FluidSolver:
 
     # -- (b) projection --
 
-    def project(self, *, state_in: FluidState, state_out: FluidState, dt: float) -> None:
+    def project(self, *, state_in: FluidState, state_out: FluidState, dt: float, last_stage: bool = True) -> None:
         """Make state_out.velocity (u~) divergence-free with rho^{n+1} = state_out.density:
         div((1/rho) grad phi) = div(u~)/dt, u = u~ - (dt/rho) grad phi, p^{n+1} = p^n + phi.
-        Warm start from state_in.pressure_increment; phi is kept in state_out.pressure_increment."""
+        Warm start from state_in.pressure_increment; phi is kept in state_out.pressure_increment.
+        last_stage False: a Runge-Kutta stage before the last, solved to PressureOptions.stage_tolerance."""
         grid, dev = self.model.grid, self.device
         h = float(grid.spacing)
         self.pressure.set_density(state_out.density)
@@ -295,6 +296,7 @@ class FluidSolver:
             solution_out=state_out.pressure_increment,
             pressure_in=state_in.pressure,
             pressure_out=state_out.pressure,
+            tolerance=None if last_stage else self.model.pressure.stage_tolerance,
         )
         n = wp.vec3i(*grid.shape)
         for axis in range(3):

@@ -240,11 +240,12 @@ class LiquidStepper(LiquidReadout, Stepper):
     def _fluid_step(self, current, following):
         """One fluid step current -> following: each of the scheme's stages in the order of the
         module doc (RK3's three run current -> following -> current -> following)."""
-        for index, stage in enumerate(self.solver.stages):  # an odd count of stages ends in `following`
-            self._stage(current, following, stage, check=index == 0)
+        stages = self.solver.stages
+        for index, stage in enumerate(stages):  # an odd count of stages ends in `following`
+            self._stage(current, following, stage, check=index == 0, last=index == len(stages) - 1)
             current, following = following, current
 
-    def _stage(self, current, following, stage, *, check: bool):
+    def _stage(self, current, following, stage, *, check: bool, last: bool = True):
         """One stage (the whole step for Euler and AB2): P1 over span dt, P2, F1 with the stage's
         weights, the forcing, F2 over span dt, P3."""
         dt = self.fluid_dt
@@ -266,7 +267,7 @@ class LiquidStepper(LiquidReadout, Stepper):
             self.force_to_surfaces(following)  # P2 and B on u~
         else:
             self.force_to_drum(following)  # B, on u~
-        self.solver.project(state_in=current, state_out=following, dt=stage.span * dt)  # F2
+        self.solver.project(state_in=current, state_out=following, dt=stage.span * dt, last_stage=last)  # F2
         if self.direct:
             self.move_spheres(following)  # P3: Newton-Euler
         else:

@@ -39,6 +39,9 @@ class PressureOptions:
     tolerance: float = liquid_default("pressure_tolerance")
     """Stop when |r|_2 <= tolerance |b|_2 (b with its mean removed); |r|/|b| is also the ratio of the
     divergence left after projection to the divergence of u~."""
+    stage_tolerance: float | None = liquid_default("pressure_stage_tolerance")
+    """Runge-Kutta schemes: the relative residual of the solves of every stage but the last (None:
+    tolerance); the last stage's solve keeps `tolerance`, so each step ends as divergence-free."""
     max_iterations: int = liquid_default("pressure_max_iterations")
     """Iterations before the solve stops unconverged (counted in PressureSolveStats.unconverged_solves)."""
     warm_start: bool = True
@@ -70,6 +73,8 @@ class PressureOptions:
     def __post_init__(self):
         if self.method not in PRESSURE_METHODS:
             raise ValueError(f"PressureOptions.method must be one of {PRESSURE_METHODS}, got {self.method!r}")
+        if self.stage_tolerance is not None and not 0.0 < self.stage_tolerance < 1.0:
+            raise ValueError(f"PressureOptions.stage_tolerance must be in (0, 1), got {self.stage_tolerance}")
         if not 0.0 < self.tolerance < 1.0:
             raise ValueError(f"PressureOptions.tolerance must be in (0, 1), got {self.tolerance}")
         if self.max_iterations < 1 or self.smoothing_sweeps < 1 or self.coarsest_sweeps < 0 or self.coarsest_cells_per_axis < 1:
@@ -365,11 +370,14 @@ class PressureSolver:
         self._reduce(pk.replace_residual, [n, jacobi, self._tolerance_sq, *beta, self._flat_rhs, self._solution, diag_inv, self._scalars, self._partials, r])
         self._one_block(pk.iterate_scalars, [n, self._tolerance_sq, self.options.max_iterations, self._partials, self._scalars, self._counters, self._keep_going])
 
-    def solve(self, *, solution_in: wp.array, solution_out: wp.array, pressure_in: wp.array | None = None, pressure_out: wp.array | None = None) -> None:
+    def solve(self, *, solution_in: wp.array, solution_out: wp.array, pressure_in: wp.array | None = None,
+              pressure_out: wp.array | None = None, tolerance: float | None = None) -> None:
         """Solve A phi = rhs for phi [Pa] into ``solution_out`` (float64, mean zero), starting from
         ``solution_in`` (float64) if warm-starting (it may be the same array). If ``pressure_in`` and
         ``pressure_out`` are given (may alias), also p_out = p_in + phi. Launches only: no host sync."""
         n, dev = self._n, self.device
+        # this solve's stopping rule (tolerance: instead of options.tolerance), read by the launches recorded below
+        self._tolerance_sq = float(self.options.tolerance if tolerance is None else tolerance) ** 2
         warm = int(self.options.warm_start)
         jacobi = int(self._jacobi)
         b, beta = self._flat_rhs, self._flat_beta

@@ -43,6 +43,7 @@ def drum_body_fraction(grid: FluidGrid, *, axis: int, drum_radius: float) -> np.
 def pressure_options(liquid: LiquidConfig) -> PressureOptions:
     """The pressure solve as [liquid] asks for it."""
     return PressureOptions(method=liquid.pressure_method, tolerance=liquid.pressure_tolerance,
+                           stage_tolerance=liquid.pressure_stage_tolerance,
                            max_iterations=liquid.pressure_max_iterations,
                            smoothing_sweeps=liquid.pressure_smoothing_sweeps)
 
