@@ -3,7 +3,7 @@
 The fluid step is chosen once per snapshot interval, on the host, from what the device measured:
 the smallest explicit limit any step's check saw over an interval (kernels/grid.py LIM_PEAK_RATE,
 read with the interval's read-out). The DEM step and the snapshot times stay the plan's: a fluid
-step is a whole number of rungs of `grain` DEM substeps (coupling.substep_multiple), and an
+step is a whole number of rungs of `grain` DEM substeps (liquid.substep_multiple), and an
 interval of M pairs of rungs (a block is two fluid steps) is filled by the fewest blocks whose step
 is at most the rung chosen, as even as whole rungs allow: two step lengths a rung apart at most.
 Nothing goes back to the host inside an interval.

@@ -88,7 +88,7 @@ class GraphStepper:
 
 
 class Stepper(GraphStepper):
-    """What Simulation runs, whatever the scene: DEMStepper (dry) and coupling.LiquidStepper.
+    """What Simulation runs, whatever the scene: DEMStepper (dry) and liquid.LiquidStepper.
 
     Besides advance / block_time / time: `dem`, the DEM stepper whose flags, peak speeds, contact
     count and overlap record a slot reads; the arrays a slot reads and a checkpoint holds; the
