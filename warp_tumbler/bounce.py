@@ -12,7 +12,7 @@ sphere does not get that far from the wall. U_out is read off the wall, not as t
 speed after the first contact (kept as `peak_rebound_speed`): a block end can fall inside the contact,
 where the spring is still pushing, before the outbound film has braked the sphere (St 27: by ~0.1 m/s
 within one fluid step of the separation); that reading depended on where the block ends fell
-(docs/VALIDATION.md, session 8). A run stops at the rebound's apex, once the
+(docs/VALIDATION.md, the Gondret bounces). A run stops at the rebound's apex, once the
 rebounding sphere is back at the release gap, `after_contact_time` after the first contact (U_out
 comes soon after the contact), or `free_time` after release.
 
