@@ -18,3 +18,8 @@ class SimulationError(RuntimeError):
     def __init__(self, message: str, *, fluid_time_step: float | None = None):
         super().__init__(message)
         self.fluid_time_step = fluid_time_step
+
+
+def format_point(x) -> str:
+    """A position or vector in an error message: (x, y, z) to 4 significant digits."""
+    return "(" + ", ".join(f"{float(c):.4g}" for c in x) + ")"

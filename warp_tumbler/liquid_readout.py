@@ -15,7 +15,7 @@ import sys
 import numpy as np
 import warp as wp
 
-from warp_tumbler.errors import SimulationError
+from warp_tumbler.errors import SimulationError, format_point
 from warp_tumbler.kernels import coupling as ck
 
 
@@ -174,7 +174,7 @@ class LiquidReadout:
                     where = origin + h * (index + offset)
                     kind = "face" if name.startswith("velocity") else "cell"
                     return (f"{len(bad)} value(s) of liquid {name}, the first at {kind} "
-                            f"{tuple(int(c) for c in index)}, at {_point(where)} m")
+                            f"{tuple(int(c) for c in index)}, at {format_point(where)} m")
         return "the liquid (flagged by a step, not in the current fields)"
 
     def checkpoint_arrays(self) -> dict:
@@ -207,7 +207,4 @@ class LiquidReadout:
         return (-self.forcing_impulse.numpy().sum(axis=1).astype(np.float64),
                 -self.forcing_angular_impulse.numpy().sum(axis=1).astype(np.float64))
 
-
-def _point(x) -> str:
-    return "(" + ", ".join(f"{float(c):.4g}" for c in x) + ")"
 

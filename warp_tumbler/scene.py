@@ -132,12 +132,18 @@ class LiquidScene:
         the liquid's density is uniform."""
         return self.fluid_density if self.direct else self.particle_density
 
+    @property
+    def buoyant_gravity(self) -> tuple[float, float, float]:
+        """Gravity less the liquid's buoyancy, (1 - rho_f / rho_p) g [m/s^2]: what the spheres feel
+        at rest in the liquid."""
+        buoyancy = 1.0 - self.fluid_density / self.particle_density
+        return tuple(buoyancy * g for g in self.fluid.gravity)
+
     def buoyant_gravity_step(self, fluid_dt: float) -> tuple[float, float, float]:
         """The weight less buoyancy over one fluid step, per unit mass [m/s] (the liquid's hydrostatic
         share): what P3 adds for the unforced shell, and what a touching sphere keeps with
         hydrodynamics_in_contact = false."""
-        buoyancy = 1.0 - self.fluid_density / self.particle_density
-        return tuple(buoyancy * g * fluid_dt for g in self.fluid.gravity)
+        return tuple(g * fluid_dt for g in self.buoyant_gravity)
 
 
 def _face_field(shares, device) -> FaceField:

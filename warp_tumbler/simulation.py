@@ -26,7 +26,7 @@ import warp as wp
 
 from warp_tumbler.callbacks import Slot
 from warp_tumbler.config import Config, ConfigError, config_to_dict
-from warp_tumbler.errors import SimulationError
+from warp_tumbler.errors import SimulationError, format_point
 from warp_tumbler.fill import lattice_fill, start_from_file
 from warp_tumbler.dem_model import make_state
 from warp_tumbler.plan import RUNAWAY_SPEED_FACTOR, drum_angle, plan_run, runaway_speed_limit
@@ -69,13 +69,10 @@ def check_initial_state(cfg: Config, position: np.ndarray, velocity: np.ndarray 
     outside = (np.hypot(x, y) > drum.radius) | (z < 0.0) | (z > drum.width)
     if outside.any():
         i = int(np.flatnonzero(outside)[0])
-        raise ConfigError(f"{label}: sphere {i} at {_point(position[i])} m has its centre outside the drum "
+        raise ConfigError(f"{label}: sphere {i} at {format_point(position[i])} m has its centre outside the drum "
                           f"(radius {drum.radius!r} m, 0 <= z <= {drum.width!r} m)")
     return position
 
-
-def _point(x) -> str:
-    return "(" + ", ".join(f"{float(c):.4g}" for c in x) + ")"
 
 
 @dataclass(kw_only=True)
@@ -126,9 +123,8 @@ class Simulation:
                                          use_graph=use_graph)
             # the fill settles with the DEM alone under buoyancy-reduced gravity: the liquid at rest
             # would add only drag, which changes how fast the bed settles, not where
-            buoyant = 1.0 - cfg.liquid.density / cfg.particles.density
             self.settle_stepper = DEMStepper(self.model, self.state, substeps=self.plan.substeps_per_block,
-                                             use_graph=use_graph, gravity=tuple(buoyant * g for g in cfg.scene.gravity))
+                                             use_graph=use_graph, gravity=self.scene.liquid.buoyant_gravity)
             dem_steppers = (self.stepper.dem, self.settle_stepper)
         else:
             self.stepper = DEMStepper(self.model, self.state, substeps=self.plan.substeps_per_block,
@@ -182,7 +178,7 @@ class Simulation:
             deepest = wall.max(axis=0)
             k = int(np.argmax(deepest))
             if deepest[k] > share_of_diameter * 2.0 * r[k]:
-                raise ConfigError(f"{label}: sphere {k} at {_point(x[k])} m overlaps the drum's wall by "
+                raise ConfigError(f"{label}: sphere {k} at {format_point(x[k])} m overlaps the drum's wall by "
                                   f"{deepest[k]:.3g} m, more than {share_of_diameter:g} d "
                                   f"({share_of_diameter * 2.0 * r[k]:.3g} m)")
         return float(max(overlap.max(initial=0.0), wall.max(initial=0.0)))
@@ -250,7 +246,7 @@ class Simulation:
             raise SimulationError(
                 f"runaway: sphere {i} reached {peak[i]:.3g} m/s while {during}, above the speed limit "
                 f"{self.speed_limit:.3g} m/s ([run] speed_limit; the default is {RUNAWAY_SPEED_FACTOR:g} times the "
-                f"fastest the scene can move a sphere); it is now at {_point(readout['position'][i])} m, "
+                f"fastest the scene can move a sphere); it is now at {format_point(readout['position'][i])} m, "
                 f"moving at {now:.3g} m/s. The step is unstable or a force is wrong")
         if status["neighbour_overflow"]:
             raise SimulationError(f"a sphere had more than [neighbours] max_per_particle = "
@@ -263,7 +259,7 @@ class Simulation:
         if outside.size:
             i = int(outside[0])
             raise SimulationError(f"{outside.size} sphere(s) left the drum while {during}, the first sphere {i} at "
-                                  f"{_point(readout['position'][i])} m")
+                                  f"{format_point(readout['position'][i])} m")
         self.stepper.check_limits(readout, during)
 
     def _locate_nonfinite_sphere(self, readout: dict) -> str:
@@ -273,7 +269,7 @@ class Simulation:
         if spheres.size == 0:  # flagged in the other ping-pong half only
             return "a sphere's state (found by the step, not in the current buffers)"
         i = int(spheres[0])
-        fields = ", ".join(f"{name} {_point(arrays[name][i])}" for name in arrays if bad[name][i])
+        fields = ", ".join(f"{name} {format_point(arrays[name][i])}" for name in arrays if bad[name][i])
         return f"{spheres.size} sphere(s), the first sphere {i}: {fields}"
 
     def _outside_drum(self, x: np.ndarray) -> np.ndarray:
