@@ -22,16 +22,16 @@ FORCING_PARTS = 2
 
 @wp.kernel
 def drum_speed_to_walls(
-    drum_drive: wp.array(dtype=float),
+    drum_drive: wp.array2d(dtype=float),
     step_counter: wp.array(dtype=wp.int64),
     dem_dt: float,
     # outputs
     wall_omega: wp.array(dtype=wp.float32),
 ):
     """Both end plates (and the cylinder's markers, which read wall_omega[0]) turn with the drum at
-    the DEM clock's present time."""
+    the DEM clock's present time (a liquid scene is one drum: member 0)."""
     time = wp.float32(wp.float64(step_counter[0]) * wp.float64(dem_dt))
-    omega = dem.drum_angular_velocity(drum_drive, time)
+    omega = dem.drum_angular_velocity(drum_drive, 0, time)
     wall_omega[0] = omega
     wall_omega[1] = omega
 

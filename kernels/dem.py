@@ -16,6 +16,13 @@ consecutive addresses (coalesced on the GPU):
   in floating point too, so Newton's third law holds to the last bit without atomics).
 - wall_spring (3, N) vec3: slot 0 the cylinder, 1 the plate z = 0, 2 the plate z = W.
 
+Members: the arrays may hold M independent drums (an ensemble), one after another; member (N,)
+int32 names each sphere's drum. Each member has its own contact laws (particle_law, wall_law:
+(M,) arrays), drive (drum_drive (M, 2)), status flags (status_flags (M, STATUS_FLAG_COUNT)) and
+running switch (member_active (M,): 0 holds the member still). All members share the drum's
+geometry and the clock. The cell grid is keyed by member, so contacts never cross drums; one
+drum is M = 1.
+
 Positions are float64 (vec3d), everything else float32: a sphere creeping at 1e-4 m/s moves
 1e-9 m per 1e-5 s step, below half a float32 ulp at 0.09 m from the axis. Overlaps and normals are
 formed in float64 from the centres, then carried in float32.
@@ -38,7 +45,7 @@ WALL_SLOTS = 3
 # partners (~7 in a bed) plus the three walls then take one lane each
 MAX_CONTACT_LANES = 16
 
-# status_flags indices (read by the host at snapshot times, never inside the step loop)
+# status_flags columns, one row per member (read by the host at snapshot times, never inside the step loop)
 FLAG_NEIGHBOUR_OVERFLOW = wp.constant(0)  # a sphere had more than K partners within the skin
 FLAG_SKIN_OVERRUN = wp.constant(1)  # a sphere moved more than skin/2 before the list was rebuilt
 FLAG_NONFINITE = wp.constant(2)  # a position or velocity became NaN or Inf
@@ -187,10 +194,11 @@ def drum_wall_velocity(angular_velocity: float, point: wp.vec3):
 
 
 @wp.func
-def drum_angular_velocity(drum_drive: wp.array(dtype=float), time: float):
-    """Drum speed at `time` [s]: a linear ramp from 0 at t = 0 to the target over spin_up_time."""
-    target = drum_drive[0]
-    spin_up_time = drum_drive[1]
+def drum_angular_velocity(drum_drive: wp.array2d(dtype=float), member: int, time: float):
+    """Speed of member's drum at `time` [s]: a linear ramp from 0 at t = 0 to the target over spin_up_time
+    (drum_drive[member] = target [rad/s], spin-up time [s])."""
+    target = drum_drive[member, 0]
+    spin_up_time = drum_drive[member, 1]
     if time <= 0.0:
         return 0.0
     if time >= spin_up_time:
@@ -252,13 +260,15 @@ def make_dem_substep(block_reduce: bool):
         radius: wp.array(dtype=float),
         inv_mass: wp.array(dtype=float),
         inv_inertia: wp.array(dtype=float),
+        member: wp.array(dtype=wp.int32),
+        member_active: wp.array(dtype=wp.int32),
         neighbour_partner: wp.array2d(dtype=wp.int32),
         neighbour_count: wp.array(dtype=wp.int32),
         position_at_build: wp.array(dtype=wp.vec3d),
-        particle_law: ContactLaw,
-        wall_law: ContactLaw,
+        particle_laws: wp.array(dtype=ContactLaw),
+        wall_laws: wp.array(dtype=ContactLaw),
         drum: DrumGeometry,
-        drum_drive: wp.array(dtype=float),
+        drum_drive: wp.array2d(dtype=float),
         step_counter: wp.array(dtype=wp.int64),
         substep_in_block: int,
         gravity: wp.vec3,
@@ -274,7 +284,7 @@ def make_dem_substep(block_reduce: bool):
         velocities_out: wp.array(dtype=wp.vec3),
         angular_velocities_out: wp.array(dtype=wp.vec3),
         rebuild_flag: wp.array(dtype=wp.int32),
-        status_flags: wp.array(dtype=wp.int32),
+        status_flags: wp.array2d(dtype=wp.int32),
     ):
         # block_reduce: one block of lanes per sphere (launch_tiled): lane l takes contact items l,
         # l + B, ... (the listed partners, then the three walls), so the loads of different partners
@@ -290,12 +300,18 @@ def make_dem_substep(block_reduce: bool):
         w = angular_velocities[i]
         r = radius[i]
         inv_m = inv_mass[i]
+        g = member[i]
+        active = member_active[g] != 0
+        particle_law = particle_laws[g]
+        wall_law = wall_laws[g]
         force = wp.vec3(0.0)
         torque = wp.vec3(0.0)
         largest_overlap = float(0.0)
         time = wp.float32(wp.float64(step_counter[0] + wp.int64(substep_in_block)) * wp.float64(dt))
-        omega_drum = drum_angular_velocity(drum_drive, time)
+        omega_drum = drum_angular_velocity(drum_drive, g, time)
         count = neighbour_count[i]
+        if not active:
+            count = -WALL_SLOTS  # a held member: no contact work, its springs kept as they are
         item = lane
         while item < count + WALL_SLOTS:
             if item < count:
@@ -357,18 +373,23 @@ def make_dem_substep(block_reduce: bool):
             v_new = v + dt * (force * inv_m + gravity)
             x_new = x + wp.vec3d(dt * v_new)
             w_new = w + dt * inv_inertia[i] * torque
+            if not active:  # held: the state passes through unchanged
+                v_new = v
+                x_new = x
+                w_new = w
             positions_out[i] = x_new
             velocities_out[i] = v_new
             angular_velocities_out[i] = w_new
             max_overlap[i] = largest_overlap
 
-            if not (wp.isfinite(x_new) and wp.isfinite(v_new) and wp.isfinite(w_new)):
-                status_flags[FLAG_NONFINITE] = 1
-            moved = wp.float32(wp.length(x_new - position_at_build[i]))
-            if moved > rebuild_distance:
-                rebuild_flag[0] = 1
-            if moved > overrun_distance:
-                status_flags[FLAG_SKIN_OVERRUN] = 1
+            if active:
+                if not (wp.isfinite(x_new) and wp.isfinite(v_new) and wp.isfinite(w_new)):
+                    status_flags[g, FLAG_NONFINITE] = 1
+                moved = wp.float32(wp.length(x_new - position_at_build[i]))
+                if moved > rebuild_distance:
+                    rebuild_flag[0] = 1
+                if moved > overrun_distance:
+                    status_flags[g, FLAG_SKIN_OVERRUN] = 1
 
     return dem_substep
 
@@ -379,7 +400,8 @@ dem_substep_lanes = make_dem_substep(block_reduce=True)  # a block of lanes per 
 
 @wp.struct
 class CellGrid:
-    """A uniform grid of cells at least one search radius wide over the drum's bounding box.
+    """A uniform grid of cells at least one search radius wide over the drum's bounding box, one
+    copy per member (cell_index + member x cells_per_member), so no contact crosses drums.
 
     Spheres are binned by atomics into fixed-capacity cells, so a rebuild is three plain kernels
     (clear, bin, list) that a conditional graph node can hold (wp.HashGrid's radix sort cannot be
@@ -389,6 +411,7 @@ class CellGrid:
     origin: wp.vec3d  # minimum corner [m]
     cell_width: wp.float64  # [m], >= the search radius, so partners lie in the 27 cells around
     dims: wp.vec3i  # cells along x, y, z
+    cells_per_member: int  # dims[0] dims[1] dims[2]
 
 
 @wp.func
@@ -400,8 +423,8 @@ def cell_of(grid: CellGrid, x: wp.vec3d):
 
 
 @wp.func
-def cell_index(grid: CellGrid, c: wp.vec3i):
-    return (c[0] * grid.dims[1] + c[1]) * grid.dims[2] + c[2]
+def cell_index(grid: CellGrid, member: int, c: wp.vec3i):
+    return member * grid.cells_per_member + (c[0] * grid.dims[1] + c[1]) * grid.dims[2] + c[2]
 
 
 @wp.kernel
@@ -413,18 +436,20 @@ def clear_cells(cell_count: wp.array(dtype=wp.int32)):
 def bin_spheres(
     grid: CellGrid,
     positions: wp.array(dtype=wp.vec3d),
+    member: wp.array(dtype=wp.int32),
     # outputs
     cell_count: wp.array(dtype=wp.int32),
     cell_members: wp.array2d(dtype=wp.int32),
-    status_flags: wp.array(dtype=wp.int32),
+    status_flags: wp.array2d(dtype=wp.int32),
 ):
     i = wp.tid()
-    cell = cell_index(grid, cell_of(grid, positions[i]))
+    g = member[i]
+    cell = cell_index(grid, g, cell_of(grid, positions[i]))
     slot = wp.atomic_add(cell_count, cell, 1)
     if slot < cell_members.shape[1]:
         cell_members[cell, slot] = i
     else:
-        status_flags[FLAG_NEIGHBOUR_OVERFLOW] = 1
+        status_flags[g, FLAG_NEIGHBOUR_OVERFLOW] = 1
 
 
 @wp.kernel
@@ -434,6 +459,7 @@ def build_neighbour_list(
     cell_members: wp.array2d(dtype=wp.int32),
     positions: wp.array(dtype=wp.vec3d),
     radius: wp.array(dtype=float),
+    member: wp.array(dtype=wp.int32),
     skin: float,
     old_partner: wp.array2d(dtype=wp.int32),
     old_count: wp.array(dtype=wp.int32),
@@ -443,9 +469,9 @@ def build_neighbour_list(
     new_count: wp.array(dtype=wp.int32),
     new_spring: wp.array2d(dtype=wp.vec3),
     position_at_build: wp.array(dtype=wp.vec3d),
-    status_flags: wp.array(dtype=wp.int32),
+    status_flags: wp.array2d(dtype=wp.int32),
 ):
-    """List every sphere whose surface is within `skin` of sphere i, carrying each existing
+    """List every sphere of i's member whose surface is within `skin` of sphere i, carrying each existing
     contact's tangential spring over from the old list (contact history survives rebuilds).
 
     The list is sorted by partner index: atomics fill the cells in any order on a GPU, and a
@@ -454,6 +480,7 @@ def build_neighbour_list(
     i = wp.tid()
     x = positions[i]
     r = radius[i]
+    g = member[i]
     capacity = new_partner.shape[0]
     cell_capacity = cell_members.shape[1]
     home = cell_of(grid, x)
@@ -463,7 +490,7 @@ def build_neighbour_list(
             for dz in range(-1, 2):
                 c = home + wp.vec3i(dx, dy, dz)
                 if c[0] >= 0 and c[1] >= 0 and c[2] >= 0 and c[0] < grid.dims[0] and c[1] < grid.dims[1] and c[2] < grid.dims[2]:
-                    cell = cell_index(grid, c)
+                    cell = cell_index(grid, g, c)
                     for m in range(wp.min(cell_count[cell], cell_capacity)):
                         j = cell_members[cell, m]
                         if j != i:
@@ -473,7 +500,7 @@ def build_neighbour_list(
                                     new_partner[count, i] = j
                                 count += 1
     if count > capacity:
-        status_flags[FLAG_NEIGHBOUR_OVERFLOW] = 1
+        status_flags[g, FLAG_NEIGHBOUR_OVERFLOW] = 1
         count = capacity
     # insertion sort by partner index, then carry each contact's spring over
     for a in range(1, count):
@@ -524,21 +551,27 @@ def advance_step_counter(step_counter: wp.array(dtype=wp.int64), substeps: int):
 @wp.kernel
 def flag_runaway_speed(
     velocities: wp.array(dtype=wp.vec3),
-    speed_limit: float,
+    member: wp.array(dtype=wp.int32),
+    member_active: wp.array(dtype=wp.int32),
+    speed_limit: wp.array(dtype=float),
     # in-out
     peak_speed: wp.array(dtype=float),
     # outputs
-    status_flags: wp.array(dtype=wp.int32),
+    status_flags: wp.array2d(dtype=wp.int32),
 ):
-    """Keep sphere i's peak speed [m/s] and raise FLAG_RUNAWAY above speed_limit (once per block:
-    a runaway grows, so the block's last substep sees it; NaN is FLAG_NONFINITE's). The peaks let
-    the host name the sphere after a trip, when it may have slowed down again."""
+    """Keep sphere i's peak speed [m/s] and raise its member's FLAG_RUNAWAY above the member's
+    speed_limit (once per block: a runaway grows, so the block's last substep sees it; NaN is
+    FLAG_NONFINITE's). The peaks let the host name the sphere after a trip, when it may have slowed
+    down again. A held member is not watched."""
     i = wp.tid()
+    g = member[i]
+    if member_active[g] == 0:
+        return
     speed = wp.length(velocities[i])
     if speed > peak_speed[i]:
         peak_speed[i] = speed
-    if speed > speed_limit:
-        status_flags[FLAG_RUNAWAY] = 1
+    if speed > speed_limit[g]:
+        status_flags[g, FLAG_RUNAWAY] = 1
 
 
 @wp.kernel
@@ -547,10 +580,11 @@ def count_contacts(
     radius: wp.array(dtype=float),
     neighbour_partner: wp.array2d(dtype=wp.int32),
     neighbour_count: wp.array(dtype=wp.int32),
+    member: wp.array(dtype=wp.int32),
     # outputs
     contact_total: wp.array(dtype=wp.int32),
 ):
-    """Sphere-sphere contacts (each pair once); run at snapshot times only."""
+    """Sphere-sphere contacts (each pair once) per member; run at snapshot times only."""
     i = wp.tid()
     x = positions[i]
     n = int(0)
@@ -559,7 +593,7 @@ def count_contacts(
         if j > i and wp.length(positions[j] - x) < wp.float64(radius[i] + radius[j]):
             n += 1
     if n > 0:
-        wp.atomic_add(contact_total, 0, n)
+        wp.atomic_add(contact_total, member[i], n)
 
 
 @wp.kernel

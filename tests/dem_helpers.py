@@ -77,7 +77,7 @@ def simulate_with_a_kick(monkeypatch, capsys, path, out, device, *, trips_at: fl
     kicked = []
 
     def kick_then_advance(self, blocks=1):
-        running = self.state.drum_drive.numpy()[0] != 0.0  # not settling
+        running = self.state.drum_drive.numpy()[0, 0] != 0.0  # not settling
         if running and not kicked and abs(self.time() - at_time) < 1e-6:
             top = int(np.argmax(self.state.position.numpy()[:, 1]))
             v = self.state.velocity.numpy().copy()

@@ -120,7 +120,7 @@ def landed_tiny_fill(device, lanes=1, duration=0.3):
     cfg = load_config("test_tiny")
     sim = Simulation(cfg, device=device)
     sim.stepper.contact_lanes = lanes
-    sim.state.drum_drive.assign(np.array([cfg.drum.angular_velocity, 0.0], np.float32))
+    sim.state.drum_drive.assign(np.array([[cfg.drum.angular_velocity, 0.0]], np.float32))
     sim.stepper.advance(round(duration / sim.plan.block_time))
     return cfg, sim
 

@@ -187,7 +187,7 @@ def test_nonfinite_spheres_are_caught_and_located(device):
     w[5, 1] = np.nan
     sim.state.angular_velocity.assign(w)
     flags = sim.state.status_flags.numpy().copy()
-    flags[dem_kernels.FLAG_NONFINITE] = 1
+    flags[0, dem_kernels.FLAG_NONFINITE] = 1
     sim.state.status_flags.assign(flags)
     with pytest.raises(SimulationError, match=r"non-finite values while testing: 1 sphere\(s\), the first sphere 5: "
                                               r"angular_velocity \([^)]*nan[^)]*\)"):

@@ -30,6 +30,7 @@ __all__ = [
     "RunConfig",
     "OutputConfig",
     "LubricationConfig",
+    "EnsembleConfig",
     "load_config",
     "config_from_dict",
     "config_to_dict",
@@ -327,6 +328,16 @@ class LubricationConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class EnsembleConfig:
+    """[ensemble] (optional): many drums of this scene in one run, each member a fill seed at a parameter point (warp_tumbler/ensemble.py)."""
+
+    members: int = param(1, ge=1, le=65536, doc="drums per parameter point, with fill seeds [fill] seed, seed + 1, ...")
+    sweep: dict = param(None, doc="table of dotted scene key -> array of values (e.g. \"drum.rotation_rpm\" = "
+                                  "[2, 5, 20]): the points are their Cartesian product; keys that may vary: "
+                                  "drum.rotation_rpm, drum.spin_up_time, particles.count and every [contact] key")
+
+
+@dataclass(frozen=True, kw_only=True)
 class Config:
     """A whole scene file."""
 
@@ -340,6 +351,7 @@ class Config:
     output: OutputConfig = field(default_factory=OutputConfig)
     liquid: LiquidConfig | None = field(default=None)
     lubrication: LubricationConfig = field(default_factory=LubricationConfig)
+    ensemble: EnsembleConfig | None = field(default=None)
     source: str = field(default="<dict>", compare=False, metadata=dict(internal=True))
     toml_text: str = field(default="", compare=False, metadata=dict(internal=True))
 
@@ -391,6 +403,14 @@ def _check_value(where: str, name: str, value: Any, tp, meta: dict) -> Any:
     elif tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{key} = {value!r}: must be a string")
+    elif tp is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key} = {value!r}: must be a table")
+        for name, values in value.items():
+            if (not isinstance(values, list) or not values
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)):
+                raise ConfigError(f"{key}: \"{name}\" = {values!r}: must be a non-empty array of numbers")
+        value = {name: tuple(values) for name, values in value.items()}
     elif tp is tuple:
         n = meta.get("length")
         if not isinstance(value, (list, tuple)) or (n is not None and len(value) != n):
@@ -449,8 +469,9 @@ _SECTION_TYPES = {
     "output": OutputConfig,
     "liquid": LiquidConfig,
     "lubrication": LubricationConfig,
+    "ensemble": EnsembleConfig,
 }
-_OPTIONAL_SECTIONS = ("liquid",)
+_OPTIONAL_SECTIONS = ("liquid", "ensemble")
 
 
 def config_from_dict(data: dict, *, source: str = "<dict>", toml_text: str = "") -> Config:
@@ -560,7 +581,8 @@ def config_to_dict(cfg: Config) -> dict:
         for f in dataclasses.fields(section):
             v = getattr(section, f.name)
             if v is not None:
-                table[f.name] = list(v) if isinstance(v, tuple) else v
+                table[f.name] = (list(v) if isinstance(v, tuple) else
+                                 {k: list(x) for k, x in v.items()} if isinstance(v, dict) else v)
         out[name] = table
     return out
 
@@ -595,7 +617,8 @@ def reference_markdown() -> str:
     for section, cls in _SECTION_TYPES.items():
         hints = get_type_hints(cls)
         required = (" (required)" if section in _REQUIRED_SECTIONS
-                    else " (optional: its presence makes a liquid scene)" if section in _OPTIONAL_SECTIONS else "")
+                    else " (optional: its presence makes a liquid scene)" if section == "liquid"
+                    else " (optional)" if section in _OPTIONAL_SECTIONS else "")
         lines += [f"## [{section}]{required}", "", (cls.__doc__ or "").strip().split("\n")[0].split(": ", 1)[-1], "",
                   "| key | type | default | unit | allowed | meaning |", "| --- | --- | --- | --- | --- | --- |"]
         for f in dataclasses.fields(cls):
@@ -603,7 +626,7 @@ def reference_markdown() -> str:
             tp = hints[f.name]
             base = getattr(tp, "__args__", None)
             type_name = (" or ".join("none" if a is type(None) else a.__name__ for a in base) if base
-                         else tp.__name__).replace("tuple", "array").replace("none", "omitted")
+                         else tp.__name__).replace("tuple", "array").replace("dict", "table").replace("none", "omitted")
             if f.default is not dataclasses.MISSING:
                 default = "derived" if f.default is None else repr(f.default).replace("True", "true").replace("False", "false")
             elif f.default_factory is not dataclasses.MISSING:

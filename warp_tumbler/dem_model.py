@@ -1,13 +1,16 @@
 """DemModel (what does not change during a run) and DemState (what a step advances) for the DEM.
 
-A DemModel is built from a Config; a DemState holds device arrays only, so that a step is a fixed
-sequence of kernel launches (graph-capturable) and a checkpoint is a copy of the DemState.
+A DemModel is built from a Config, or from one Config per member for an ensemble of drums advanced
+by the same launches (kernels/dem.py, "Members"); a DemState holds device arrays only, so that a
+step is a fixed sequence of kernel launches (graph-capturable) and a checkpoint is a copy of the
+DemState.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,11 +75,13 @@ def scene_lubrication(cfg: Config) -> Lubrication:
 
 @dataclass(kw_only=True)
 class DemModel:
-    """Static description of a DEM scene on one device.
+    """Static description of a DEM scene on one device: one drum, or M members one after another.
 
     particle_radius: sphere radii [m], shape (N,)
     particle_inv_mass: 1/m [1/kg], shape (N,)
     particle_inv_inertia: 1/I with I = 2/5 m r^2 [1/(kg m^2)], shape (N,)
+    particle_member: each sphere's member, int32 (N,); member m holds spheres member_start[m]:member_start[m + 1]
+    particle_law_table, wall_law_table: the members' ContactLaws on the device, shape (M,)
     """
 
     device: str
@@ -86,8 +91,12 @@ class DemModel:
     particle_inv_inertia: wp.array
     particle_mass_host: np.ndarray  # [kg] (N,), for energies and output
     particle_inertia_host: np.ndarray  # [kg m^2] (N,)
-    particle_law: dem_kernels.ContactLaw
-    wall_law: dem_kernels.ContactLaw
+    particle_member: wp.array
+    member_start: np.ndarray  # (M + 1,) int64
+    particle_laws: tuple  # one ContactLaw per member
+    wall_laws: tuple
+    particle_law_table: wp.array
+    wall_law_table: wp.array
     drum: dem_kernels.DrumGeometry
     gravity: tuple  # [m/s^2]
     contact_time: float  # shortest contact duration in the scene [s]
@@ -97,6 +106,19 @@ class DemModel:
     neighbour_check_interval: int  # substeps between rebuild checks (even)
     lubrication: Lubrication = dataclasses.field(default_factory=Lubrication)
     lubrication_range: float = 0.0  # gap [m] within which a pair interacts without touching (the cutoff)
+
+    @property
+    def member_count(self) -> int:
+        return len(self.particle_laws)
+
+    @property
+    def particle_law(self) -> dem_kernels.ContactLaw:
+        """The sphere-sphere law of a one-drum scene (member 0's)."""
+        return self.particle_laws[0]
+
+    @property
+    def wall_law(self) -> dem_kernels.ContactLaw:
+        return self.wall_laws[0]
 
     @property
     def search_radius(self) -> float:
@@ -149,20 +171,35 @@ def dem_step_limits(cfg: Config) -> tuple[float, float]:
     return t_c, dt_max
 
 
-def build_model(cfg: Config, *, device: str, dt: float) -> DemModel:
-    """The DemModel of a scene with DEM step `dt` (at most dem_step_limits(cfg)[1])."""
-    t_c, dt_max = dem_step_limits(cfg)
-    if dt > dt_max * (1.0 + 1e-6):
-        raise ValueError(f"dt = {dt!r} s exceeds the DEM limit {dt_max!r} s (contact time / steps_per_contact_time)")
-    n = cfg.particles.count
-    radius = np.full(n, cfg.particles.radius)
-    mass = np.full(n, cfg.particles.mass)
-    inertia = 0.4 * mass * radius**2
+def member_laws(cfg: Config, lubrication: Lubrication) -> tuple:
+    """(sphere-sphere, sphere-wall) ContactLaw of one scene or member."""
     c = cfg.contact
-    lubrication = scene_lubrication(cfg)
     common = dict(stiffness_normal=c.stiffness_normal, stiffness_tangential=c.stiffness_tangential_value,
                   tangential_damping_ratio=c.tangential_damping_ratio, tangential_spring=c.tangential_spring,
                   lubrication=lubrication)
+    return (make_contact_law(restitution=c.restitution, friction=c.friction, **common),
+            make_contact_law(restitution=c.restitution_wall, friction=c.friction_wall, **common))
+
+
+def build_model(cfg: Config, *, device: str, dt: float, members: Sequence[Config] | None = None) -> DemModel:
+    """The DemModel of a scene with DEM step `dt` (at most dem_step_limits' limit of every member).
+
+    members: one Config per drum of an ensemble (warp_tumbler.ensemble builds them from `cfg`,
+    differing only where a member may); None is the one drum `cfg`. The drum, gravity, neighbour
+    list and lubrication are `cfg`'s."""
+    members = [cfg] if members is None else list(members)
+    limits = [dem_step_limits(member) for member in members]
+    t_c, dt_max = min(t for t, _ in limits), min(limit for _, limit in limits)
+    if dt > dt_max * (1.0 + 1e-6):
+        raise ValueError(f"dt = {dt!r} s exceeds the DEM limit {dt_max!r} s (contact time / steps_per_contact_time)")
+    counts = [member.particles.count for member in members]
+    n = sum(counts)
+    radius = np.concatenate([np.full(m.particles.count, m.particles.radius) for m in members])
+    mass = np.concatenate([np.full(m.particles.count, m.particles.mass) for m in members])
+    inertia = 0.4 * mass * radius**2
+    member_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    lubrication = scene_lubrication(cfg)
+    laws = [member_laws(member, lubrication) for member in members]
     drum = dem_kernels.DrumGeometry()
     drum.radius = cfg.drum.radius
     drum.width = cfg.drum.width
@@ -176,8 +213,12 @@ def build_model(cfg: Config, *, device: str, dt: float) -> DemModel:
         particle_inv_inertia=wp.array(1.0 / inertia, dtype=float, device=device),
         particle_mass_host=mass,
         particle_inertia_host=inertia,
-        particle_law=make_contact_law(restitution=c.restitution, friction=c.friction, **common),
-        wall_law=make_contact_law(restitution=c.restitution_wall, friction=c.friction_wall, **common),
+        particle_member=wp.array(np.repeat(np.arange(len(members)), counts), dtype=wp.int32, device=device),
+        member_start=member_start,
+        particle_laws=tuple(law for law, _ in laws),
+        wall_laws=tuple(law for _, law in laws),
+        particle_law_table=wp.array([law for law, _ in laws], dtype=dem_kernels.ContactLaw, device=device),
+        wall_law_table=wp.array([law for _, law in laws], dtype=dem_kernels.ContactLaw, device=device),
         drum=drum,
         gravity=tuple(cfg.scene.gravity),
         contact_time=t_c,
@@ -199,7 +240,10 @@ class DemState:
     the primary arrays.
     neighbour_partner (K, N), neighbour_count (N,), tangential_spring (K, N) [m],
     wall_spring (3, N) [m]: contact history (see kernels/dem.py).
-    step_counter (1,) int64: substeps since t = 0 (the drum's clock).
+    step_counter (1,) int64: substeps since t = 0 (the drums' clock).
+    drum_drive (M, 2): each member's [target angular velocity rad/s, spin-up time s];
+    member_active (M,) int32: 0 holds a member still (settled while others settle, or stopped);
+    status_flags (M, STATUS_FLAG_COUNT) int32: each member's device flags.
     """
 
     position: wp.array
@@ -214,7 +258,8 @@ class DemState:
     wall_spring: wp.array
     position_at_build: wp.array
     step_counter: wp.array
-    drum_drive: wp.array  # [target angular velocity rad/s, spin-up time s]
+    drum_drive: wp.array
+    member_active: wp.array
     max_overlap: wp.array  # largest overlap seen by each sphere since the last reset [m]
     rebuild_flag: wp.array
     status_flags: wp.array
@@ -227,8 +272,11 @@ class DemState:
 def make_state(model: DemModel, position: np.ndarray, velocity: np.ndarray | None = None,
                angular_velocity: np.ndarray | None = None, *, control) -> DemState:
     """A DemState at the given sphere centres [m] (velocities default to rest), with no contact history,
-    driven by `control` (scene.Control)."""
+    driven by `control` (a scene.Control, or one per member)."""
     n, k, device = model.particle_count, model.max_neighbours, model.device
+    controls = list(control) if isinstance(control, Sequence) else [control] * model.member_count
+    if len(controls) != model.member_count:
+        raise ValueError(f"{len(controls)} controls for {model.member_count} members")
     position = np.asarray(position, dtype=np.float64).reshape(n, 3)
     velocity = np.zeros((n, 3), np.float32) if velocity is None else np.asarray(velocity, np.float32).reshape(n, 3)
     angular_velocity = (np.zeros((n, 3), np.float32) if angular_velocity is None
@@ -253,9 +301,10 @@ def make_state(model: DemModel, position: np.ndarray, velocity: np.ndarray | Non
         wall_spring=wp.zeros((dem_kernels.WALL_SLOTS, n), dtype=wp.vec3, device=device),
         position_at_build=vec3d(position),
         step_counter=wp.zeros(1, dtype=wp.int64, device=device),
-        drum_drive=wp.array([control.drum_angular_velocity, max(control.spin_up_time, 0.0)], dtype=float,
+        drum_drive=wp.array([[c.drum_angular_velocity, max(c.spin_up_time, 0.0)] for c in controls], dtype=float,
                             device=device),
+        member_active=wp.ones(model.member_count, dtype=wp.int32, device=device),
         max_overlap=wp.zeros(n, dtype=float, device=device),
         rebuild_flag=wp.ones(1, dtype=wp.int32, device=device),
-        status_flags=wp.zeros(dem_kernels.STATUS_FLAG_COUNT, dtype=wp.int32, device=device),
+        status_flags=wp.zeros((model.member_count, dem_kernels.STATUS_FLAG_COUNT), dtype=wp.int32, device=device),
     )

@@ -37,15 +37,22 @@ from warp_tumbler.run_file import (CHECKPOINT_GROUPS, CHECKPOINT_PROGRESS, FORMA
                                    live_writer)
 
 
-def snapshot_fields(particle_count: int, *, liquid_midplane: tuple | None = None, live_step: bool = False) -> dict:
+# /members/status is fixed-length (written in place during the run): a stop's message is cut to this
+MEMBER_STATUS_BYTES = 400
+
+
+def snapshot_fields(particle_count: int, *, liquid_midplane: tuple | None = None, live_step: bool = False,
+                    member_count: int | None = None) -> dict:
     """name -> (per-snapshot shape, dtype[, attrs]) of the growing /snapshots datasets.
 
     liquid_midplane: (ny, nx, origin (3,) [m], spacing [m]) of a liquid scene's mid-plane, None
-    when dry; live_step: [liquid] step_control = "live" (the step and its rejections are kept)."""
+    when dry; live_step: [liquid] step_control = "live" (the step and its rejections are kept);
+    member_count: an ensemble's M (drum angle, contact count and largest overlap per member)."""
     n = particle_count
-    fields = {"time": ((), "f8"), "drum_angle": ((), "f8"), "wall_time": ((), "f8"),
+    each = () if member_count is None else (member_count,)
+    fields = {"time": ((), "f8"), "drum_angle": (each, "f8"), "wall_time": ((), "f8"),
               "position": ((n, 3), "f4"), "velocity": ((n, 3), "f4"), "angular_velocity": ((n, 3), "f4"),
-              "contact_count": ((), "i4"), "max_overlap": ((), "f4")}
+              "contact_count": (each, "i4"), "max_overlap": (each, "f4")}
     if liquid_midplane is not None:
         ny, nx, origin, spacing = liquid_midplane
         fields["liquid_velocity_midplane"] = ((ny, nx, 3), "f4", {"origin": origin, "spacing": float(spacing)})
@@ -199,6 +206,30 @@ class RunWriter:
         """/fill: how the settling ended."""
         self.write_attrs("fill", {"settled": settled, "settle_time": settle_time, "rms_speed": rms_speed,
                                   "seed": seed})
+
+    def write_members(self, attrs: dict, arrays: dict):
+        """An ensemble's /members (Simulation.member_metadata), with each member's status "ok" and
+        failed_at NaN, which write_member_stop changes in place (SWMR mode allows that)."""
+        self.write_attrs("members", attrs)
+        group = self.file["members"]
+        for name, data in arrays.items():
+            if name in group:
+                del group[name]
+            if data.dtype == object:
+                group.create_dataset(name, data=data, dtype=h5py.string_dtype())
+            else:
+                group.create_dataset(name, data=data)
+        count = int(attrs["count"])
+        if "status" not in group:
+            group.create_dataset("status", data=np.full(count, b"ok", dtype=f"S{MEMBER_STATUS_BYTES}"))
+            group.create_dataset("failed_at", data=np.full(count, np.nan))
+
+    def write_member_stop(self, member: int, why: str, time: float):
+        """Member `member` was stopped at simulated `time` [s] for `why`."""
+        group = self.file["members"]
+        group["status"][member] = f"failed: {why}".encode()[:MEMBER_STATUS_BYTES]
+        group["failed_at"][member] = time
+        self.file.flush()
 
     def start_snapshots(self, snapshot_fields: dict):
         """Create the growing datasets and enter SWMR mode (no new objects after this)."""

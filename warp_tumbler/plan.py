@@ -112,14 +112,17 @@ def _liquid_time_step(cfg: Config, grid) -> tuple[float, tuple]:
                      f"using {lowered:.3g} s ({LIQUID_STEP_SAFETY} of it, adapt_time_step = true)",)
 
 
-def plan_run(cfg: Config, duration: float | None = None) -> RunPlan:
+def plan_run(cfg: Config, duration: float | None = None, members=None) -> RunPlan:
     """Choose dt <= contact_time/steps_per_contact_time so that snapshots fall on block ends.
+
+    members: an ensemble's member Configs (the DEM step is the smallest any member needs).
 
     Dry: a block is substeps_per_launch DEM substeps. Liquid: a block is two fluid steps (the liquid
     states ping-pong), each filled by an even number of DEM substeps; the fluid step is shortened
     so that a snapshot interval holds whole blocks. Raises ConfigError for a fluid step past the
     limits known in advance (liquid_step_limits) unless the scene lets it be lowered."""
-    t_c, dt_max = dem_step_limits(cfg)
+    limits = [dem_step_limits(member) for member in (members or [cfg])]
+    t_c, dt_max = min(t for t, _ in limits), min(limit for _, limit in limits)
     interval = cfg.output.snapshot_interval
     duration = cfg.run.duration if duration is None else duration
     first = math.ceil(cfg.output.record_start / interval - 1e-9)

@@ -228,15 +228,22 @@ def build_liquid_scene(cfg: Config, model: DemModel) -> LiquidScene:
 
 @dataclass(kw_only=True)
 class Scene:
-    """What a run is built from: the DEM model, the liquid's (None for a dry scene) and the drive."""
+    """What a run is built from: the DEM model, the liquid's (None for a dry scene) and the drive of
+    each member (one drum: one)."""
 
     model: DemModel
     liquid: LiquidScene | None
-    control: Control
+    controls: tuple
+
+    @property
+    def control(self) -> Control:
+        """The drive of a one-drum scene (member 0's)."""
+        return self.controls[0]
 
 
-def build_scene(cfg: Config, *, device: str, dt: float) -> Scene:
-    """The scene of a config with DEM step `dt` [s] on `device`."""
-    model = build_model(cfg, device=device, dt=dt)
+def build_scene(cfg: Config, *, device: str, dt: float, members=None) -> Scene:
+    """The scene of a config with DEM step `dt` [s] on `device`; members: an ensemble's member
+    Configs (dry scenes only)."""
+    model = build_model(cfg, device=device, dt=dt, members=members)
     return Scene(model=model, liquid=build_liquid_scene(cfg, model) if cfg.is_liquid else None,
-                 control=Control.from_config(cfg))
+                 controls=tuple(Control.from_config(member) for member in (members or [cfg])))

@@ -34,6 +34,13 @@ def add_cli(sub):
                         "whose last snapshot is taken (or --start-snapshot K)")
     p.add_argument("--start-snapshot", type=int, default=None, metavar="K",
                    help="with a run file as the start: its snapshot K, 0 the first, -1 the last ([fill] from_snapshot)")
+    p.add_argument("--members", type=int, default=None, metavar="M",
+                   help="run M drums of the scene at once, with fill seeds [fill] seed, seed + 1, ... (per point of "
+                        "--sweep; [ensemble] members): one run file for all (docs/FORMAT.md, /members)")
+    p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2,...",
+                   help="vary a scene key across the ensemble, e.g. --sweep drum.rotation_rpm=2,5,20 --sweep "
+                        "contact.friction=0.3,0.5 (the Cartesian product, each point with --members seeds; "
+                        "[ensemble] sweep). Keys: drum.rotation_rpm, drum.spin_up_time, particles.count, contact.*")
     p.add_argument("--resume", type=Path, default=None, metavar="RUN.h5",
                    help="continue RUN.h5 from its last checkpoint, appending the remaining snapshots to it "
                         "(same scene and warp-tumbler version; the same device repeats the run bit for bit)")
@@ -136,6 +143,7 @@ def start_run(args: argparse.Namespace, rerun_target, log_every) -> int:
     cfg = load_config(args.config or DEFAULT_SCENE, overrides)  # validated after the override
     if args.fluid_time_step is not None:
         cfg = with_fluid_time_step(cfg, args.fluid_time_step)
+    cfg = with_ensemble(cfg, members=args.members, sweeps=args.sweep)
     device = pick_device(args.device)
     apply_determinism(args.deterministic)
 
@@ -156,14 +164,37 @@ def start_run(args: argparse.Namespace, rerun_target, log_every) -> int:
                   async_readout=args.readout == "async")
 
 
+def with_ensemble(cfg, *, members: int | None, sweeps: list[str]):
+    """cfg with --members and --sweep folded into its [ensemble] table (a --sweep key replaces the
+    scene's values of that key), so that the run file's resolved scene holds the whole ensemble."""
+    from warp_tumbler.config import ConfigError, config_from_dict, config_to_dict
+    from warp_tumbler.ensemble import parse_sweep
+
+    if members is None and not sweeps:
+        return cfg
+    data = config_to_dict(cfg)
+    table = data.setdefault("ensemble", {})
+    if members is not None:
+        table["members"] = members
+    for text in sweeps:
+        key, values = parse_sweep(text)
+        table.setdefault("sweep", {})[key] = list(values)
+    try:
+        return config_from_dict(data, source=cfg.source, toml_text=cfg.toml_text)
+    except ConfigError as e:
+        raise ConfigError(f"--members/--sweep: {e}") from None
+
+
 def build_simulation(cfg, *, device: str, use_graph: bool):
-    """The Simulation of a scene; what it refuses (the fill, the fluid step's limits) is named with
-    the scene file, as load_config names what it refuses."""
+    """The Simulation of a scene (an ensemble when its [ensemble] table asks for one); what it
+    refuses (the members, the fill, the fluid step's limits) is named with the scene file, as
+    load_config names what it refuses."""
     from warp_tumbler.config import ConfigError
+    from warp_tumbler.ensemble import build_ensemble
     from warp_tumbler.simulation import Simulation
 
     try:
-        return Simulation(cfg, device=device, use_graph=use_graph)
+        return Simulation(cfg, device=device, use_graph=use_graph, ensemble=build_ensemble(cfg))
     except ConfigError as e:
         raise ConfigError(f"{cfg.source}: {e}") from None
 
@@ -243,8 +274,12 @@ def record(sim, writer, logger, rerun_target, *, out: Path, quiet: bool, device:
     try:
         if not quiet:
             announce(sim, out=out, device=device, resumed=resumed)
+        if sim.ensemble is not None:
+            sim.member_stop_listeners.append(lambda member, why, t: warn(f"stopped at t = {t:.4g} s: {why}"))
         if not resumed:
             write_start(sim, writer, progress, device=device)
+        if sim.ensemble is not None:
+            sim.member_stop_listeners.append(writer.write_member_stop)
         sim.run(callbacks=run_callbacks(sim, writer, logger, progress), async_readout=async_readout)
         status = "complete"
     except SimulationError as e:
@@ -282,8 +317,13 @@ def announce(sim, *, out: Path, device: str, resumed: bool) -> None:
     if plan.live:
         liquid = (f", fluid dt live from {plan.fluid_dt:.3e} s up to "
                   f"{plan.max_substeps_per_fluid_step * plan.dt:.3e} s")
+    spheres = f"{cfg.particles.count} spheres"
+    if sim.ensemble is not None:
+        e = sim.ensemble
+        spheres = (f"{e.count} drums ({e.point_count} points x {e.members_per_point} seeds), "
+                   f"{sim.model.particle_count} spheres")
     print(f"warp-tumbler: {cfg.scene.name} on {device} ({wp.get_device(device).name}): "
-          f"{cfg.particles.count} spheres, dt = {plan.dt:.3e} s (contact time / "
+          f"{spheres}, dt = {plan.dt:.3e} s (contact time / "
           f"{plan.contact_time / plan.dt:.1f}){liquid}, {plan.snapshot_count} snapshots every "
           f"{plan.snapshot_interval:.4g} s to t = {plan.last_snapshot * plan.snapshot_interval:.4g} s "
           f"{where} {out}",
@@ -300,8 +340,10 @@ def write_start(sim, writer, progress, *, device: str) -> None:
     writer.write_scene(meta["scene"], toml=cfg.toml_text, resolved=meta["resolved"], source=cfg.source,
                        device_name=f"{device} ({wp.get_device(device).name})")
     writer.write_particles(radius=sim.model.particle_radius.numpy(), mass=sim.model.particle_mass_host,
-                           inertia=sim.model.particle_inertia_host, count=cfg.particles.count,
+                           inertia=sim.model.particle_inertia_host, count=sim.model.particle_count,
                            density=cfg.particles.density)
+    if sim.ensemble is not None:
+        writer.write_members(*sim.member_metadata())
     fill = sim.settle(progress)
     if progress.enabled and progress.tty:
         print(file=sys.stderr)
@@ -310,6 +352,10 @@ def write_start(sim, writer, progress, *, device: str) -> None:
              f"(rms speed {fill.rms_speed:.2e} m/s); running anyway")
     writer.write_fill(settled=fill.settled, settle_time=fill.settle_time, rms_speed=fill.rms_speed,
                       seed=fill.seed)
+    if sim.ensemble is not None:
+        writer.write_members(*sim.member_metadata())
+        for member, (why, t) in sorted(sim.member_stops.items()):
+            writer.write_member_stop(member, why, t)
     writer.start_checkpoint(sim.checkpoint_fields())
     writer.start_snapshots(sim.snapshot_fields())
 
@@ -355,6 +401,12 @@ def report_done(sim, writer, logger, rerun_target, *, out: Path, here: float, wa
             f"included)" if resumed else f"{wall:.1f} s wall")
     print(f"warp-tumbler: done in {took}, {sim.substeps_done} substeps since the fill ({rate:.3g}/s), "
           f"{writer.snapshot_count} snapshots in {out}", file=sys.stderr)
+    if sim.ensemble is not None:
+        simulated = sim.plan.last_snapshot * sim.plan.snapshot_interval
+        running = sim.member_count - len(sim.member_stops)
+        print(f"warp-tumbler: {running} of {sim.member_count} members ran to the end"
+              f"{'' if running == sim.member_count else ' (the others stopped: /members/status)'}; "
+              f"{sim.member_count * simulated / wall:.3g} drum-simulated seconds per wall second", file=sys.stderr)
     if logger is not None:
         print(f"warp-tumbler: Rerun: {logger.logged_count} snapshots logged in {logger.log_seconds:.2f} s "
               f"({100.0 * logger.log_seconds / here:.1f}% of the wall time), {rerun_target.describe()}",

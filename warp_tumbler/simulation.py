@@ -18,6 +18,7 @@ Guards (docs/FORMAT.md, "Robustness"):
 
 from __future__ import annotations
 
+import json
 import time as wallclock
 from dataclasses import dataclass
 
@@ -48,6 +49,18 @@ class _IntervalRejected(Exception):
     def __init__(self, error: "SimulationError", peak_rate: float):
         super().__init__(str(error))
         self.error, self.peak_rate = error, peak_rate
+
+
+def _rms(velocity: np.ndarray) -> float:
+    v = velocity.astype(np.float64)
+    return float(np.sqrt(np.mean(np.sum(v * v, axis=1))))
+
+
+def scene_lattice_fill(cfg: Config) -> np.ndarray:
+    """The jittered lattice fill of a scene (or member) [m], (N, 3)."""
+    return lattice_fill(count=cfg.particles.count, diameter=cfg.particles.diameter, drum_radius=cfg.drum.radius,
+                        drum_width=cfg.drum.width, lattice_spacing=cfg.fill.lattice_spacing, jitter=cfg.fill.jitter,
+                        seed=cfg.fill.seed, gravity=cfg.scene.gravity)
 
 
 def check_initial_state(cfg: Config, position: np.ndarray, velocity: np.ndarray | None, *,
@@ -85,7 +98,12 @@ class FillInfo:
 
 class Simulation:
     """One scene on one device: DemModel, DemState and stepper, plus fill, flag checks, checkpoints and
-    the recording loop.
+    the recording loop; with `ensemble` (ensemble.build_ensemble, dry scenes), its M drums at once.
+
+    An ensemble's members settle each as it would alone (a settled member is held still while the
+    others settle, so each starts t = 0 from its own settled bed), share the clock and the plan, and
+    a member whose flags trip is stopped, reported (member_stop_listeners) and held, while the
+    others run on; the run stops only when every member has.
 
     `position` / `velocity` (N, 3) replace the lattice fill and the rest it starts from; centres
     outside the drum and spheres overlapping by more than their smaller radius are refused. Without
@@ -93,12 +111,17 @@ class Simulation:
     lattice fill. `start_record`: what /scene records of where the start came from."""
 
     def __init__(self, cfg: Config, *, device: str, duration: float | None = None, use_graph: bool = True,
-                 position: np.ndarray | None = None, velocity: np.ndarray | None = None):
+                 position: np.ndarray | None = None, velocity: np.ndarray | None = None, ensemble=None):
         self.cfg = cfg
         self.device = device
-        self.plan = plan_run(cfg, duration)
-        self.scene = build_scene(cfg, device=device, dt=self.plan.dt)
+        self.ensemble = ensemble
+        member_configs = ensemble.configs if ensemble is not None else None
+        self.member_configs = member_configs or [cfg]
+        self.plan = plan_run(cfg, duration, members=member_configs)
+        self.scene = build_scene(cfg, device=device, dt=self.plan.dt, members=member_configs)
         self.model = self.scene.model
+        if ensemble is not None and position is not None:
+            raise ValueError("an ensemble fills each member on the lattice with its own seed")
         given = position is not None
         overlap_limit, label = None, "initial positions"
         self.start_record = {"start_from": "arrays" if given else "lattice"}
@@ -110,11 +133,8 @@ class Simulation:
         if given:
             position = check_initial_state(cfg, position, velocity, label=label)
         else:
-            position = lattice_fill(count=cfg.particles.count, diameter=cfg.particles.diameter,
-                                    drum_radius=cfg.drum.radius, drum_width=cfg.drum.width,
-                                    lattice_spacing=cfg.fill.lattice_spacing, jitter=cfg.fill.jitter,
-                                    seed=cfg.fill.seed, gravity=cfg.scene.gravity)
-        self.state = make_state(self.model, position, velocity, control=self.scene.control)
+            position = np.concatenate([scene_lattice_fill(member) for member in self.member_configs])
+        self.state = make_state(self.model, position, velocity, control=self.scene.controls)
         if cfg.is_liquid:
             from warp_tumbler.liquid import LiquidStepper
 
@@ -133,9 +153,12 @@ class Simulation:
             dem_steppers = (self.stepper,)
         initial_overlap = self._deepest_initial_overlap(share_of_diameter=overlap_limit, label=label) if given else 0.0
         initial_speed = float(np.linalg.norm(velocity, axis=1).max(initial=0.0)) if velocity is not None else 0.0
-        self.speed_limit = runaway_speed_limit(cfg, initial_speed=initial_speed, initial_overlap=initial_overlap)
-        for stepper in dem_steppers:  # before any block is captured
-            stepper.speed_limit = self.speed_limit
+        self.speed_limits = np.array([runaway_speed_limit(member, initial_speed=initial_speed,
+                                                          initial_overlap=initial_overlap)
+                                      for member in self.member_configs])
+        self.speed_limit = float(self.speed_limits[0])  # one drum's
+        for stepper in dem_steppers:
+            stepper.speed_limit = self.speed_limits
         self._dem_steppers = dem_steppers
         self.step_control = None
         if self.plan.live:
@@ -144,6 +167,9 @@ class Simulation:
             self.step_control = LiveStepControl.for_plan(self.plan, safety=cfg.liquid.step_safety)
         self._interval_starts = {}  # live: point parity -> the device copy a rejected interval is redone from
         self.fill_info: FillInfo | None = None
+        self.member_fill: list[FillInfo] = []  # each member's, after settle
+        self.member_stops: dict[int, tuple[str, float]] = {}  # stopped member -> (why, simulated time [s])
+        self.member_stop_listeners = []  # called as listener(member, why, time) when a member is stopped
         self.substeps_done = 0
         self.snapshot_index = 0  # the slot the state is at: time = snapshot_index * snapshot_interval
         self._slot_done = False  # whether that slot's snapshot and checkpoint are done (a restored one)
@@ -185,85 +211,148 @@ class Simulation:
 
     # -- phases ---------------------------------------------------------------------------------
 
-    def _set_drive(self, angular_velocity: float, spin_up_time: float):
-        self.state.drum_drive.assign(np.array([angular_velocity, spin_up_time], dtype=np.float32))
+    @property
+    def member_count(self) -> int:
+        return self.model.member_count
+
+    def member_spheres(self, member: int) -> slice:
+        start = self.model.member_start
+        return slice(int(start[member]), int(start[member + 1]))
+
+    def _set_drives(self, drives):
+        """Each member's (target angular velocity [rad/s], spin-up time [s])."""
+        self.state.drum_drive.assign(np.array(drives, dtype=np.float32).reshape(self.member_count, 2))
+
+    def _hold_members(self, held: np.ndarray):
+        """Run (False) or hold still (True) each member; a stopped member stays held."""
+        held = np.asarray(held, dtype=bool).copy()
+        held[list(self.member_stops)] = True
+        self.state.member_active.assign((~held).astype(np.int32))
 
     def rms_speed(self) -> float:
-        v = self.state.velocity.numpy().astype(np.float64)
-        return float(np.sqrt(np.mean(np.sum(v * v, axis=1))))
+        return _rms(self.state.velocity.numpy())
+
+    def member_rms_speeds(self) -> np.ndarray:
+        """Each member's rms sphere speed [m/s] (host copy)."""
+        v = self.state.velocity.numpy()
+        return np.array([_rms(v[self.member_spheres(m)]) for m in range(self.member_count)])
 
     def settle(self, progress=None) -> FillInfo:
-        """Let the fill fall and come to rest with the drum still; then t = 0 and the drum may turn."""
-        f = self.cfg.fill
-        self._set_drive(0.0, 0.0)
+        """Let the fill fall and come to rest with the drum still; then t = 0 and the drum may turn.
+        An ensemble's member is held from the check at which it settled (alone, its run would end
+        there), so every member starts from the bed it would have alone."""
+        f, count = self.cfg.fill, self.member_count
+        self._set_drives([(0.0, 0.0)] * count)
         blocks_per_check = max(1, round(f.settle_check_interval / self.plan.block_time))
-        settled, elapsed = not f.settle or self.model.particle_count == 0, 0.0
-        rms = self.rms_speed() if self.model.particle_count else 0.0
-        if progress is not None and not settled:
-            progress.settling(elapsed, rms, f.settle_rms_speed, f.settle_time_max)
-        while not settled and elapsed < f.settle_time_max:
+        settled = np.full(count, not f.settle or self.model.particle_count == 0)
+        settle_time = np.zeros(count)
+        elapsed = 0.0
+        rms = self.member_rms_speeds() if self.model.particle_count else np.zeros(count)
+        if progress is not None and not settled.all():
+            progress.settling(elapsed, float(rms.max()), f.settle_rms_speed, f.settle_time_max)
+        while not settled.all() and elapsed < f.settle_time_max:
             self.settle_stepper.advance(blocks_per_check)
             elapsed += blocks_per_check * self.plan.block_time
             self.substeps_done += blocks_per_check * self.plan.substeps_per_block
-            rms = self.rms_speed()
+            now = self.member_rms_speeds()
+            rms = np.where(settled, rms, now)  # a held member keeps the speed it settled at
             self.check_flags(during="settling")
-            settled = rms < f.settle_rms_speed
+            done = (rms < f.settle_rms_speed) | np.isin(np.arange(count), list(self.member_stops))
+            settle_time[done & ~settled] = elapsed
+            settled |= done
+            if count > 1 and not settled.all():
+                self._hold_members(settled)
             if progress is not None:
-                progress.settling(elapsed, rms, f.settle_rms_speed, f.settle_time_max)
+                progress.settling(elapsed, float(rms[~settled].max(initial=rms.min())), f.settle_rms_speed,
+                                  f.settle_time_max)
+        settle_time[~settled] = elapsed
         self.state.step_counter.zero_()
         self.stepper.take_max_overlap()
-        drive = self.scene.control
-        self._set_drive(drive.drum_angular_velocity, drive.spin_up_time)
+        self._set_drives([(c.drum_angular_velocity, c.spin_up_time) for c in self.scene.controls])
+        if count > 1:
+            self._hold_members(np.zeros(count, dtype=bool))
         self.stepper.start_run()
-        self.fill_info = FillInfo(settled=settled, settle_time=elapsed, rms_speed=rms, seed=f.seed)
+        stopped = np.isin(np.arange(count), list(self.member_stops))
+        settled &= ~stopped
+        self.member_fill = [FillInfo(settled=bool(settled[m]), settle_time=float(settle_time[m]),
+                                     rms_speed=float(rms[m]), seed=c.fill.seed)
+                            for m, c in enumerate(self.member_configs)]
+        self.fill_info = (self.member_fill[0] if count == 1 else
+                          FillInfo(settled=bool(settled[~stopped].all()), settle_time=elapsed,
+                                   rms_speed=float(rms[~stopped].max(initial=0.0)), seed=f.seed))
         return self.fill_info
 
     # -- flags ------------------------------------------------------------------------------------
 
     def check_flags(self, during: str, readout: dict | None = None):
-        """Raise SimulationError naming what tripped and where, if a device flag is up.
+        """Raise SimulationError naming what tripped and where, if a device flag is up; in an
+        ensemble, stop the members whose flags are up (SimulationError once every member has).
 
         readout: a slot's SlotReadout.wait(), whose flags and sphere state are checked (the spheres
         are named from it); None reads the device now. The liquid's trips are located on the
         device as it is now, which in an asynchronous run is a slot later (the record is sticky)."""
         if readout is None:
             readout = self.readout.read(recorded=False)
-        status = DEMStepper.status_from_flags(readout["status_flags"])
-        nonfinite = self.stepper.nonfinite_locations(readout)
+        if self.ensemble is None:
+            why = self._dem_trip(readout, 0, during, nonfinite=self.stepper.nonfinite_locations(readout))
+            if why is not None:
+                raise SimulationError(why)
+            self.stepper.check_limits(readout, during)
+            return
+        for m, member in enumerate(self.ensemble.members):
+            if m in self.member_stops:
+                continue
+            why = self._dem_trip(readout, m, during)
+            if why is not None:
+                self._stop_member(m, f"{self.ensemble.describe(member)}: {why}", self.readout_time(readout))
+        if len(self.member_stops) == self.member_count:
+            first = self.member_stops[min(self.member_stops)][0]
+            raise SimulationError(f"every member of the ensemble has stopped; the first, {first}")
+
+    def _stop_member(self, member: int, why: str, time: float):
+        self.member_stops[member] = (why, time)
+        self._hold_members(np.zeros(self.member_count, dtype=bool))
+        for listener in self.member_stop_listeners:
+            listener(member, why, time)
+
+    def _dem_trip(self, readout: dict, member: int, during: str, nonfinite: list | None = None) -> str | None:
+        """What member's device flags (and `nonfinite`, the scene's own non-finite findings) say
+        went wrong, naming its spheres by their index in the member; None if nothing did."""
+        spheres = self.member_spheres(member)
+        status = DEMStepper.status_from_flags(readout["status_flags"][member])
+        position, velocity = readout["position"][spheres], readout["velocity"][spheres]
+        nonfinite = list(nonfinite or [])
         if status["nonfinite"]:
-            nonfinite.append(self._locate_nonfinite_sphere(readout))
+            nonfinite.append(self._locate_nonfinite_sphere(readout, spheres))
         if nonfinite:
-            raise SimulationError(f"non-finite values while {during}: {'; '.join(nonfinite)}. The step is unstable: "
-                                  "raise [contact] steps_per_contact_time or lower the stiffness"
-                                  + self.stepper.unstable_step_advice)
+            return (f"non-finite values while {during}: {'; '.join(nonfinite)}. The step is unstable: "
+                    "raise [contact] steps_per_contact_time or lower the stiffness" + self.stepper.unstable_step_advice)
         if status["runaway"]:
             # the running stepper's peaks as read with the flags; another's (settling) do not change
             peaks = [readout["peak_speed"]] + [s.peak_speed.numpy() for s in self._dem_steppers
                                                if s is not self.readout.dem]
-            peak = np.max(peaks, axis=0)
+            peak = np.max(peaks, axis=0)[spheres]
             i = int(np.argmax(peak))
-            now = float(np.linalg.norm(readout["velocity"][i]))
-            raise SimulationError(
-                f"runaway: sphere {i} reached {peak[i]:.3g} m/s while {during}, above the speed limit "
-                f"{self.speed_limit:.3g} m/s ([run] speed_limit; the default is {RUNAWAY_SPEED_FACTOR:g} times the "
-                f"fastest the scene can move a sphere); it is now at {format_point(readout['position'][i])} m, "
-                f"moving at {now:.3g} m/s. The step is unstable or a force is wrong")
+            now = float(np.linalg.norm(velocity[i]))
+            return (f"runaway: sphere {i} reached {peak[i]:.3g} m/s while {during}, above the speed limit "
+                    f"{self.speed_limits[member]:.3g} m/s ([run] speed_limit; the default is {RUNAWAY_SPEED_FACTOR:g} "
+                    f"times the fastest the scene can move a sphere); it is now at {format_point(position[i])} m, "
+                    f"moving at {now:.3g} m/s. The step is unstable or a force is wrong")
         if status["neighbour_overflow"]:
-            raise SimulationError(f"a sphere had more than [neighbours] max_per_particle = "
-                                  f"{self.model.max_neighbours} partners within the skin while {during}; raise it")
+            return (f"a sphere had more than [neighbours] max_per_particle = {self.model.max_neighbours} partners "
+                    f"within the skin while {during}; raise it")
         if status["skin_overrun"]:
-            raise SimulationError(f"a sphere moved more than skin/2 = {self.model.overrun_distance:.3g} m between "
-                                  f"neighbour-list checks while {during}; lower [neighbours] check_interval or "
-                                  "raise [neighbours] skin")
-        outside = self._outside_drum(readout["position"])
+            return (f"a sphere moved more than skin/2 = {self.model.overrun_distance:.3g} m between "
+                    f"neighbour-list checks while {during}; lower [neighbours] check_interval or raise [neighbours] skin")
+        outside = self._outside_drum(position)
         if outside.size:
             i = int(outside[0])
-            raise SimulationError(f"{outside.size} sphere(s) left the drum while {during}, the first sphere {i} at "
-                                  f"{format_point(readout['position'][i])} m")
-        self.stepper.check_limits(readout, during)
+            return (f"{outside.size} sphere(s) left the drum while {during}, the first sphere {i} at "
+                    f"{format_point(position[i])} m")
+        return None
 
-    def _locate_nonfinite_sphere(self, readout: dict) -> str:
-        arrays = {name: readout[name] for name in ("position", "velocity", "angular_velocity")}
+    def _locate_nonfinite_sphere(self, readout: dict, spheres: slice = slice(None)) -> str:
+        arrays = {name: readout[name][spheres] for name in ("position", "velocity", "angular_velocity")}
         bad = {name: ~np.isfinite(a).all(axis=1) for name, a in arrays.items()}
         spheres = np.flatnonzero(np.logical_or.reduce(list(bad.values())))
         if spheres.size == 0:  # flagged in the other ping-pong half only
@@ -291,14 +380,21 @@ class Simulation:
     def snapshot_from(self, readout: dict) -> dict:
         """The snapshot dict (snapshot_fields, less wall_time) of a recorded slot's read-out."""
         t = self.readout_time(readout)
+        angles = np.array([drum_angle(t, c.drum_angular_velocity, c.spin_up_time) for c in self.scene.controls])
+        overlap = readout["max_overlap"]
+        if self.ensemble is None:
+            per_member = {"drum_angle": float(angles[0]), "contact_count": int(readout["contact_total"][0]),
+                          "max_overlap": float(overlap.max(initial=0.0))}
+        else:
+            per_member = {"drum_angle": angles, "contact_count": readout["contact_total"].copy(),
+                          "max_overlap": np.array([overlap[self.member_spheres(m)].max(initial=0.0)
+                                                   for m in range(self.member_count)])}
         snapshot = {
             "time": t,
-            "drum_angle": drum_angle(t, self.scene.control.drum_angular_velocity, self.scene.control.spin_up_time),
             "position": readout["position"],
             "velocity": readout["velocity"],
             "angular_velocity": readout["angular_velocity"],
-            "contact_count": int(readout["contact_total"][0]),
-            "max_overlap": float(readout["max_overlap"].max(initial=0.0)),
+            **per_member,
             **self.stepper.snapshot_values(readout),
         }
         if self.step_control is not None:
@@ -362,7 +458,8 @@ class Simulation:
         from warp_tumbler.output import snapshot_fields
 
         return snapshot_fields(self.model.particle_count, liquid_midplane=self.stepper.midplane_geometry(),
-                               live_step=self.step_control is not None)
+                               live_step=self.step_control is not None,
+                               member_count=self.member_count if self.ensemble is not None else None)
 
     def is_checkpoint_slot(self, k: int) -> bool:
         return k == self.plan.last_snapshot or (k > 0 and k % self.plan.checkpoint_every == 0)
@@ -520,7 +617,7 @@ class Simulation:
                 "substeps_per_snapshot": plan.substeps_per_block * plan.blocks_per_snapshot,
                 "snapshot_interval": plan.snapshot_interval,
                 "checkpoint_interval": plan.checkpoint_every * plan.snapshot_interval,
-                "speed_limit": self.speed_limit,
+                **({"speed_limit": self.speed_limit} if self.ensemble is None else {"member_count": self.member_count}),
                 "skin": m.skin,
                 **self.start_record,
                 **({"max_fluid_dt": plan.max_substeps_per_fluid_step * plan.dt} if plan.live else {}),
@@ -530,3 +627,27 @@ class Simulation:
             },
             "resolved": config_to_dict(cfg),
         }
+
+    def member_metadata(self) -> tuple[dict, dict]:
+        """An ensemble's /members (docs/FORMAT.md): (attrs, name -> array), what the members were
+        given and, after settle, how their fills settled; the stops are written as they happen."""
+        e, count = self.ensemble, self.member_count
+        attrs = {"count": count, "varied": json.dumps(e.varied_keys), "members_per_point": e.members_per_point,
+                 "sweep": json.dumps([[key, list(values)] for key, values in e.sweep])}
+        arrays = {
+            "sphere_start": self.model.member_start.astype(np.int64),
+            "point": np.array([m.point for m in e.members], dtype=np.int32),
+            "seed": np.array([m.seed for m in e.members], dtype=np.int64),
+            "angular_velocity": np.array([m.cfg.drum.angular_velocity for m in e.members]),
+            "rotation_rpm": np.array([m.cfg.drum.rotation_rpm for m in e.members]),
+            "spin_up_time": np.array([m.cfg.drum.spin_up_time for m in e.members]),
+            "speed_limit": self.speed_limits.astype(np.float64),
+            "overrides": np.array([json.dumps(m.overrides) for m in e.members], dtype=object),
+            **{f"parameters/{key}": np.array([float(m.overrides[key]) for m in e.members])
+               for key, _ in e.sweep},
+        }
+        if self.member_fill:
+            arrays.update(settled=np.array([f.settled for f in self.member_fill]),
+                          settle_time=np.array([f.settle_time for f in self.member_fill]),
+                          rms_speed=np.array([f.rms_speed for f in self.member_fill]))
+        return attrs, arrays

@@ -22,14 +22,17 @@ from warp_tumbler.dem_model import DemModel, DemState
 
 
 def cell_grid(model: DemModel) -> dem_kernels.CellGrid:
-    """Cells of at least one search radius over the drum's bounding box, with a cell of margin."""
+    """Cells of at least one search radius over the drum's bounding box, with a cell of margin (one
+    copy of the grid per member)."""
     width = model.search_radius
     lower = np.array([-model.drum.radius - width, -model.drum.radius - width, -width])
     upper = np.array([model.drum.radius + width, model.drum.radius + width, model.drum.width + width])
     grid = dem_kernels.CellGrid()
     grid.origin = wp.vec3d(*lower)
     grid.cell_width = width
-    grid.dims = wp.vec3i(*np.maximum(1, np.ceil((upper - lower) / width)).astype(int))
+    dims = np.maximum(1, np.ceil((upper - lower) / width)).astype(int)
+    grid.dims = wp.vec3i(*dims)
+    grid.cells_per_member = int(np.prod(dims))
     return grid
 
 
@@ -142,7 +145,7 @@ class DEMStepper(Stepper):
     """Advances a DemState by blocks of DEM substeps (contact forces, walls, gravity, integration)."""
 
     def __init__(self, model: DemModel, state: DemState, *, substeps: int, use_graph: bool = True,
-                 gravity: tuple | None = None, speed_limit: float = math.inf):
+                 gravity: tuple | None = None, speed_limit=math.inf):
         if substeps < 2 or substeps % 2:
             raise ValueError(f"substeps = {substeps}: must be even and >= 2 (ping-pong buffers)")
         self.model = model
@@ -154,19 +157,31 @@ class DEMStepper(Stepper):
         n, k = model.particle_count, model.max_neighbours
         self.search_radius = model.search_radius
         self.cells = cell_grid(model)
-        cell_total = int(np.prod([self.cells.dims[a] for a in range(3)]))
+        cell_total = self.cells.cells_per_member * model.member_count
         self.cell_count = wp.zeros(cell_total, dtype=wp.int32, device=self.device)
         self.cell_members = wp.zeros((cell_total, cell_capacity(model)), dtype=wp.int32, device=self.device)
         self.scratch_partner = wp.full((k, n), -1, dtype=wp.int32, device=self.device)
         self.scratch_count = wp.zeros(n, dtype=wp.int32, device=self.device)
         self.scratch_spring = wp.zeros((k, n), dtype=wp.vec3, device=self.device)
-        self.contact_total = wp.zeros(1, dtype=wp.int32, device=self.device)
+        self.contact_total = wp.zeros(model.member_count, dtype=wp.int32, device=self.device)
         self.use_graph = use_graph
         self.contact_lanes = contact_lanes(n, self.device)
-        # a sphere faster than this [m/s] raises FLAG_RUNAWAY (read before the block is captured)
-        self.speed_limit = float(speed_limit)
+        # a sphere faster than its member's limit [m/s] raises FLAG_RUNAWAY (set before the block is captured)
+        self.speed_limit_table = wp.zeros(model.member_count, dtype=float, device=self.device)
+        self.speed_limit = speed_limit
         self.peak_speed = wp.zeros(n, dtype=float, device=self.device)  # [m/s] at block ends, per sphere
         self.rebuild_neighbours()
+
+    @property
+    def speed_limit(self) -> np.ndarray:
+        """Each member's runaway speed [m/s], (M,)."""
+        return self.speed_limit_table.numpy().astype(np.float64)
+
+    @speed_limit.setter
+    def speed_limit(self, limit):
+        """One limit for every member, or one per member [m/s]."""
+        limits = np.broadcast_to(np.asarray(limit, dtype=np.float64), (self.model.member_count,))
+        self.speed_limit_table.assign(limits.astype(np.float32))
 
     # -- pieces ---------------------------------------------------------------------------------
 
@@ -176,9 +191,11 @@ class DEMStepper(Stepper):
         wp.launch(dem_kernels.clear_cells, dim=self.cell_count.shape[0], device=self.device,
                   outputs=[self.cell_count])
         wp.launch(dem_kernels.bin_spheres, dim=m.particle_count, device=self.device,
-                  inputs=[self.cells, s.position], outputs=[self.cell_count, self.cell_members, s.status_flags])
+                  inputs=[self.cells, s.position, m.particle_member],
+                  outputs=[self.cell_count, self.cell_members, s.status_flags])
         wp.launch(dem_kernels.build_neighbour_list, dim=m.particle_count, device=self.device,
-                  inputs=[self.cells, self.cell_count, self.cell_members, s.position, m.particle_radius, m.skin,
+                  inputs=[self.cells, self.cell_count, self.cell_members, s.position, m.particle_radius,
+                          m.particle_member, m.skin,
                           s.neighbour_partner, s.neighbour_count, s.tangential_spring],
                   outputs=[self.scratch_partner, self.scratch_count, self.scratch_spring,
                            s.position_at_build, s.status_flags])
@@ -194,8 +211,8 @@ class DEMStepper(Stepper):
             src, dst = dst, src
         arguments = dict(
             inputs=[*src, m.particle_radius, m.particle_inv_mass, m.particle_inv_inertia,
-                    s.neighbour_partner, s.neighbour_count, s.position_at_build,
-                    m.particle_law, m.wall_law, m.drum, s.drum_drive, s.step_counter,
+                    m.particle_member, s.member_active, s.neighbour_partner, s.neighbour_count, s.position_at_build,
+                    m.particle_law_table, m.wall_law_table, m.drum, s.drum_drive, s.step_counter,
                     substep_in_block, self.gravity, m.dt, m.rebuild_distance, m.overrun_distance,
                     s.tangential_spring, s.wall_spring, s.max_overlap],
             outputs=[*dst, s.rebuild_flag, s.status_flags], device=self.device)
@@ -217,7 +234,8 @@ class DEMStepper(Stepper):
         wp.launch(dem_kernels.advance_step_counter, dim=1, device=self.device,
                   inputs=[self.state.step_counter, substeps])
         wp.launch(dem_kernels.flag_runaway_speed, dim=self.model.particle_count, device=self.device,
-                  inputs=[self.state.velocity, self.speed_limit, self.peak_speed], outputs=[self.state.status_flags])
+                  inputs=[self.state.velocity, self.model.particle_member, self.state.member_active,
+                          self.speed_limit_table, self.peak_speed], outputs=[self.state.status_flags])
 
     @property
     def block_time(self) -> float:
@@ -229,21 +247,25 @@ class DEMStepper(Stepper):
 
     def state_arrays(self) -> dict:
         """The DEM's share of a checkpoint: the DemState's fields, the pending list rebuild and the
-        overlap record since the last snapshot (both carry over)."""
+        overlap record since the last snapshot (both carry over), and an ensemble's running switches
+        (a stopped member stays stopped)."""
         arrays = {f"dem/{name}": getattr(self.state, name) for name in self.state.CHECKPOINT_FIELDS}
         arrays["dem/rebuild_flag"] = self.state.rebuild_flag
         arrays["dem/max_overlap"] = self.state.max_overlap
+        if self.model.member_count > 1:
+            arrays["dem/member_active"] = self.state.member_active
         return arrays
 
     # -- read-outs (outside the step loop) -----------------------------------------------------
 
     def status(self) -> dict:
-        """Device flags: neighbour overflow, skin overrun, non-finite state, runaway speed (host copy)."""
+        """Device flags of any member: neighbour overflow, skin overrun, non-finite state, runaway
+        speed (host copy)."""
         return self.status_from_flags(self.state.status_flags.numpy())
 
     def contact_count(self) -> int:
-        """Touching pairs now (host copy)."""
-        return int(self.enqueue_contact_count().numpy()[0])
+        """Touching pairs now, all members (host copy)."""
+        return int(self.enqueue_contact_count().numpy().sum())
 
     def take_max_overlap(self) -> float:
         """Largest overlap any sphere had since the last call [m]; resets the record."""
@@ -266,19 +288,21 @@ class DEMStepper(Stepper):
 
     @staticmethod
     def status_from_flags(flags: np.ndarray) -> dict:
-        """status() from a host copy of DemState.status_flags (one taken on the stream, not now)."""
+        """status() from a host copy of DemState.status_flags (one taken on the stream, not now): a
+        member's row, or the (M, STATUS_FLAG_COUNT) table (a flag up in any member)."""
+        flags = np.asarray(flags).reshape(-1, dem_kernels.STATUS_FLAG_COUNT).max(axis=0)
         return {"neighbour_overflow": bool(flags[dem_kernels.FLAG_NEIGHBOUR_OVERFLOW]),
                 "skin_overrun": bool(flags[dem_kernels.FLAG_SKIN_OVERRUN]),
                 "nonfinite": bool(flags[dem_kernels.FLAG_NONFINITE]),
                 "runaway": bool(flags[dem_kernels.FLAG_RUNAWAY])}
 
     def enqueue_contact_count(self) -> wp.array:
-        """Launch the count of touching pairs into `contact_total` (1,) int32 and return it unread:
-        the caller copies it out on the same stream (contact_count() is the synchronous read)."""
+        """Launch the count of touching pairs into `contact_total` (M,) int32, per member, and return it
+        unread: the caller copies it out on the same stream (contact_count() is the synchronous read)."""
         s, m = self.state, self.model
         self.contact_total.zero_()
         wp.launch(dem_kernels.count_contacts, dim=m.particle_count, device=self.device,
-                  inputs=[s.position, m.particle_radius, s.neighbour_partner, s.neighbour_count],
+                  inputs=[s.position, m.particle_radius, s.neighbour_partner, s.neighbour_count, m.particle_member],
                   outputs=[self.contact_total])
         return self.contact_total
 

@@ -197,7 +197,7 @@ def dry_agreement_run(device: str, times=AGREEMENT_TIMES) -> tuple[Config, dict]
     """Positions and velocities of the unsettled air_5rpm fill falling into a turning drum at `times`."""
     cfg = load_config("air_5rpm", {"run.duration": 1.0, "output.record_start": 0.0})
     sim = Simulation(cfg, device=device)
-    sim.state.drum_drive.assign(np.array([cfg.drum.angular_velocity, 0.0], np.float32))
+    sim.state.drum_drive.assign(np.array([[cfg.drum.angular_velocity, 0.0]], np.float32))
     out, done = {}, 0
     for t in times:
         blocks = round(t / sim.plan.block_time)

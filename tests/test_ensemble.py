@@ -1,0 +1,153 @@
+"""Ensembles: M drums in the same launches (warp_tumbler/ensemble.py, kernels/dem.py "Members").
+
+The claim the design rests on: a member is the drum it would be alone. The CPU runs one lane per
+sphere and sums each sphere's contacts in partner order, so a member repeats its one-drum run bit
+for bit, settling included, whatever the other members do; that also shows that no contact
+crosses members (their spheres fill the same space).
+"""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+from warp_tumbler.config import ConfigError, load_config
+from warp_tumbler.ensemble import build_ensemble, parse_sweep
+from warp_tumbler.simulation import Simulation
+
+DURATION = 0.1  # s: spin-up (0.1 s) of test_tiny, where the bed is lifted and contacts slide
+FIELDS = ("position", "velocity", "angular_velocity")
+
+
+def recorded(sim: Simulation) -> list[dict]:
+    snapshots = []
+    sim.settle()
+    sim.run(on_snapshot=lambda s: snapshots.append({k: np.array(s[k]) for k in (*FIELDS, "time", "contact_count")}))
+    return snapshots
+
+
+@pytest.fixture(scope="module")
+def ensemble_run(device):
+    base = load_config("test_tiny", {"run.duration": DURATION})
+    ensemble = build_ensemble(base, members=2, sweep=[("contact.friction", (0.3, 0.5)),
+                                                      ("drum.rotation_rpm", (30.0, 60.0))])
+    sim = Simulation(base, device=device, ensemble=ensemble)
+    return ensemble, sim, recorded(sim)
+
+
+def test_members_are_the_cartesian_product_with_their_seeds(ensemble_run):
+    ensemble, sim, _ = ensemble_run
+    assert ensemble.count == 8 and ensemble.point_count == 4
+    points = [(m.overrides["contact.friction"], m.overrides["drum.rotation_rpm"], m.seed) for m in ensemble.members]
+    assert points == [(f, w, s) for f in (0.3, 0.5) for w in (30.0, 60.0) for s in (7, 8)]
+    assert [m.cfg.contact.friction for m in ensemble.members] == [p[0] for p in points]
+    assert sim.model.particle_count == 8 * 40 and list(sim.model.member_start) == list(range(0, 321, 40))
+
+
+@pytest.mark.parametrize("member", [1, 6])
+def test_a_member_repeats_its_drum_alone_bit_for_bit(ensemble_run, member, device):
+    """Member 1 (seed 8, mu 0.3, 30 rpm) and 6 (seed 7, mu 0.5, 60 rpm) against the same scene run
+    alone: every snapshot's positions, velocities and spins, and the settling, identical."""
+    ensemble, sim, together = ensemble_run
+    cfg = ensemble.members[member].cfg
+    alone_sim = Simulation(cfg, device=device, duration=DURATION)
+    assert alone_sim.plan.dt == sim.plan.dt
+    alone = recorded(alone_sim)
+    spheres = sim.member_spheres(member)
+    assert len(alone) == len(together) > 3
+    for a, b in zip(alone, together):
+        assert a["time"] == b["time"]
+        for name in FIELDS:
+            np.testing.assert_array_equal(a[name], b[name][spheres], err_msg=f"{name} at t = {a['time']}")
+        assert a["contact_count"] == b["contact_count"][member]
+    assert alone_sim.fill_info.settle_time == sim.member_fill[member].settle_time
+    assert alone_sim.fill_info.rms_speed == sim.member_fill[member].rms_speed
+
+
+def test_members_differ_and_contacts_stay_inside_members(ensemble_run):
+    """The members are different drums (a sweep that changed nothing would pass the test above),
+    and every listed partner of a sphere belongs to its member."""
+    ensemble, sim, together = ensemble_run
+    last = together[-1]["position"]
+    first, second = last[sim.member_spheres(0)], last[sim.member_spheres(2)]  # seed 7 at 30 and at 60 rpm
+    assert np.abs(first - second).max() > 1e-3
+    member = sim.model.particle_member.numpy()
+    partner, count = sim.state.neighbour_partner.numpy(), sim.state.neighbour_count.numpy()
+    listed = np.arange(partner.shape[0])[:, None] < count[None, :]
+    assert listed.sum() > 0
+    owner = np.broadcast_to(np.arange(partner.shape[1]), partner.shape)[listed]
+    np.testing.assert_array_equal(member[partner[listed]], member[owner])
+
+
+def test_a_member_that_blows_up_is_stopped_and_the_others_run_on(tmp_path, monkeypatch, capsys, device):
+    """A NaN put into one sphere of member 1 after the first slot (t = 0.02 s): the run goes on to
+    the end, the file records member 1's stop (what, when) and the others' snapshots stay finite."""
+    from warp_tumbler.cli import main
+    from warp_tumbler.stepper import DEMStepper
+
+    original = DEMStepper.advance
+    broken = []
+
+    def break_then_advance(self, blocks=1):
+        if self.state.drum_drive.numpy()[0, 0] != 0.0 and not broken and self.time() > 0.0:
+            v = self.state.velocity.numpy().copy()
+            v[40 + 5] = np.nan  # member 1, its sphere 5
+            self.state.velocity.assign(v)
+            broken.append(self.time())
+        original(self, blocks)
+
+    monkeypatch.setattr(DEMStepper, "advance", break_then_advance)
+    out = tmp_path / "ensemble.h5"
+    assert main(["simulate", "test_tiny", "--device", device, "--out", str(out), "--quiet", "--duration", "0.06",
+                 "--members", "3"]) == 0
+    err = capsys.readouterr().err
+    # the NaN spreads to its contact partners within the interval: the message names the first of them
+    assert "member 1 (fill.seed 8): non-finite values while running (t = 0.04 s): " in err and "sphere(s)" in err, err
+    with h5py.File(out, "r") as f:
+        status = [s.decode() for s in f["members/status"][()]]
+        assert status[0] == status[2] == "ok" and status[1].startswith("failed: member 1 (fill.seed 8): non-finite")
+        assert f["members/failed_at"][1] == pytest.approx(broken[0] + 0.02) and np.isnan(f["members/failed_at"][0])
+        assert f["/"].attrs["status"] == "complete"
+        position = f["snapshots/position"][()]
+        start = f["members/sphere_start"][()]
+        assert np.isfinite(position[:, start[0]:start[1]]).all() and np.isfinite(position[:, start[2]:]).all()
+
+
+def test_every_member_stopped_stops_the_run(device):
+    from warp_tumbler.errors import SimulationError
+
+    base = load_config("test_tiny", {"run.duration": 0.04})
+    sim = Simulation(base, device=device, ensemble=build_ensemble(base, members=2))
+    sim.settle()
+    sim.state.velocity.assign(np.full((80, 3), np.nan, np.float32))
+    with pytest.raises(SimulationError, match=r"every member of the ensemble has stopped; the first, member 0 "
+                                              r"\(fill.seed 7\): non-finite"):
+        sim.run()
+
+
+@pytest.mark.parametrize("sweep, message", [
+    ([("drum.diameter", (0.06, 0.08))], r"\"drum.diameter\" cannot vary between members"),
+    ([("contact.friction", (0.3, -1.0))], r"the point contact.friction = -1.0: \[contact\] friction = -1.0: must be"),
+    ([("fill.seed", (1, 2))], r"members set the seeds"),
+    ([("contact.friction", (0.3, 0.3))], r"repeats a value"),
+])
+def test_what_a_member_cannot_take_is_refused_naming_it(sweep, message):
+    with pytest.raises(ConfigError, match=message):
+        build_ensemble(load_config("test_tiny"), members=2, sweep=sweep)
+
+
+def test_sweep_text_and_scene_table():
+    assert parse_sweep("drum.rotation_rpm=2,5,20") == ("drum.rotation_rpm", (2.0, 5.0, 20.0))
+    assert parse_sweep("particles.count=30,40") == ("particles.count", (30, 40))
+    for bad in ("contact.friction", "contact.friction=", "contact.friction=0.3,x"):
+        with pytest.raises(ConfigError, match="--sweep"):
+            parse_sweep(bad)
+    with pytest.raises(ConfigError, match="ensembles are of dry scenes"):
+        build_ensemble(load_config("test_liquid_tiny"), members=2)
+    assert build_ensemble(load_config("test_tiny"), members=1) is None
+    cfg = load_config("test_tiny", {"ensemble.members": 3, "ensemble.sweep": {"contact.restitution": [0.5, 0.9]}})
+    ensemble = build_ensemble(cfg)
+    assert ensemble.count == 6 and ensemble.varied_keys == ["fill.seed", "contact.restitution"]
+    with pytest.raises(ConfigError, match=r"\[ensemble\] sweep: \"contact.friction\" = \[\]: must be a non-empty"):
+        load_config("test_tiny", {"ensemble.sweep": {"contact.friction": []}})
