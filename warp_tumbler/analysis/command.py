@@ -1,4 +1,5 @@
-"""`warp-tumbler analyze RUN.h5 [RUN.h5 …] [--report DIR]`: a finished run into the seed's results."""
+"""`warp-tumbler analyze RUN.h5 [RUN.h5 …] [--report DIR]`: a finished run into the seed's results; an
+ensemble run file (many drums) member by member, with per-point means and intervals."""
 
 from __future__ import annotations
 
@@ -7,8 +8,8 @@ import math
 import sys
 from pathlib import Path
 
-from warp_tumbler.analysis.core import AnalysisSettings, RunAnalysis, analyze_snapshots
-from warp_tumbler.analysis.run_data import RunData, RunFileError, read_run, write_analysis
+from warp_tumbler.analysis.core import AnalysisSettings, RunAnalysis
+from warp_tumbler.analysis.run_data import RunData, RunFileError, analyze_run, read_run, write_analysis
 from warp_tumbler.errors import UserError
 
 
@@ -19,10 +20,12 @@ def add_cli(subparsers) -> None:
                     "repose, the strip's velocity profile, flowing-layer thickness, surface speeds and the "
                     "mass-flux check. Results go into each file's /analysis group (replacing an earlier "
                     "one); --report adds a markdown report with figures, and a Table 1 beside the seed's "
-                    "numbers over all the runs given. Lengths in metres; d is the mean sphere diameter. "
-                    "Method: docs/ANALYSIS.md.")
+                    "numbers over all the runs given. An ensemble run file (several drums) is analysed member "
+                    "by member, with each parameter point's mean and 95%% confidence interval over its members. "
+                    "Lengths in metres; d is the mean sphere diameter. Method: docs/ANALYSIS.md.")
     p.add_argument("runs", nargs="+", metavar="RUN.h5", help="run files written by `warp-tumbler simulate`")
-    p.add_argument("--report", metavar="DIR", help="write report.md and PNG figures into DIR (needs matplotlib)")
+    p.add_argument("--report", metavar="DIR", help="write report.md and PNG figures into DIR (needs matplotlib); "
+                   "with several files, each ensemble's report goes into DIR/<file stem>/")
     p.add_argument("--no-write", action="store_true", help="leave the run files untouched (no /analysis)")
     p.add_argument("--fit-fraction", type=float, metavar="F", help="central fraction of the surface chord fitted "
                    "(default 0.8)")
@@ -42,13 +45,6 @@ def settings_from_args(args: argparse.Namespace) -> AnalysisSettings:
                   strip_alignment=args.strip_alignment, box_height=args.box_height, surface_band=args.surface_band,
                   min_drop=None if args.min_drop_deg is None else math.radians(args.min_drop_deg))
     return AnalysisSettings(**{k: v for k, v in chosen.items() if v is not None})
-
-
-def analyze_run(run: RunData, settings: AnalysisSettings) -> RunAnalysis:
-    """Analyse a run read by read_run."""
-    return analyze_snapshots(run.time, run.position, run.velocity, run.radius, drum_radius=run.drum_radius,
-                             drum_width=run.drum_width, angular_velocity=run.angular_velocity,
-                             gravity=run.gravity, settings=settings)
 
 
 def summary_lines(run: RunData, analysis: RunAnalysis) -> list[str]:
@@ -86,8 +82,17 @@ def run_analyze(args: argparse.Namespace) -> int:
             ensure_matplotlib()  # fail before the work, not after
         except ImportError as e:
             raise UserError(str(e)) from None
+    ensembles = [path for path in args.runs if _is_ensemble(path)]
     results = []
     for path in args.runs:
+        if path in ensembles:
+            result = analyze_ensemble_file(path, settings, write=not args.no_write)
+            if args.report:
+                from warp_tumbler.analysis.ensemble_report import write_ensemble_report
+
+                directory = Path(args.report) if len(args.runs) == 1 else Path(args.report) / Path(path).stem
+                print(f"report: {write_ensemble_report(directory, result)}")
+            continue
         try:
             run = read_run(path)
             analysis = analyze_run(run, settings)
@@ -99,7 +104,7 @@ def run_analyze(args: argparse.Namespace) -> int:
             raise UserError(f"{path}: {e}") from None
         print("\n".join(summary_lines(run, analysis)))
         results.append((run, analysis))
-    if args.report:
+    if args.report and results:
         from warp_tumbler.analysis.report import write_report
 
         report = write_report(Path(args.report), results)
@@ -111,3 +116,34 @@ def run_analyze(args: argparse.Namespace) -> int:
         print(table_1_markdown(results))
     sys.stdout.flush()
     return 0
+
+
+def _is_ensemble(path: str) -> bool:
+    from warp_tumbler.analysis.ensemble import is_ensemble
+
+    try:
+        return is_ensemble(path)
+    except RunFileError as e:
+        raise UserError(str(e)) from None
+
+
+def analyze_ensemble_file(path: str, settings: AnalysisSettings, *, write: bool):
+    """Every member of an ensemble run file, the per-point table printed, the results written into
+    its /analysis (unless write is False); UserError when /members is damaged or no member could
+    be analysed."""
+    from warp_tumbler.analysis.ensemble import analyze_ensemble, read_ensemble, write_ensemble_analysis
+    from warp_tumbler.analysis.ensemble_report import summary_lines as ensemble_summary_lines
+
+    try:
+        ensemble = read_ensemble(path)
+        result = analyze_ensemble(ensemble, settings)
+        if not result.used:
+            notes = "; ".join(f"member {r.member.index}: {r.note}" for r in result.members[:3])
+            more = "; …" if len(result.members) > 3 else ""
+            raise UserError(f"{path}: no member could be analysed ({notes}{more})")
+        if write:
+            write_ensemble_analysis(path, result)
+    except RunFileError as e:
+        raise UserError(str(e)) from None
+    print("\n".join(ensemble_summary_lines(result)))
+    return result

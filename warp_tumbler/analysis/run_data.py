@@ -8,6 +8,7 @@ the root attributes are left as they are. (HDF5 does not reclaim the space of an
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import sys
@@ -17,12 +18,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from warp_tumbler.analysis.core import RunAnalysis
+from warp_tumbler.analysis.core import AnalysisSettings, RunAnalysis, analyze_snapshots
 from warp_tumbler.run_file import RunFile, RunFileError, repair_hint
 
 ANALYSIS_GROUP = "analysis"
 ANALYSIS_FORMAT = "warp-tumbler-analysis"
 ANALYSIS_FORMAT_VERSION = 1
+MEMBERS_GROUP = "members"  # present in an ensemble run file only (docs/FORMAT.md, "Ensembles")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -86,6 +88,9 @@ def read_run(path: str | Path) -> RunData:
     """Read a run's scene numbers and finished snapshots (the length of /snapshots/time)."""
     path = Path(path)
     with RunFile(path) as run, run.reading():  # RunFileError: missing, not a run file, damaged
+        if MEMBERS_GROUP in run.file:
+            raise RunFileError(f"{path}: an ensemble of {run.file[MEMBERS_GROUP].attrs.get('count', '?')} drums, "
+                               "not one run: read its members with warp_tumbler.analysis.ensemble.read_ensemble")
         scene = run.scene
         name = str(scene.get("name", path.stem))
         snapshots = run.snapshots("time", "position", "velocity")
@@ -114,8 +119,24 @@ def _write_dataclass(group: h5py.Group, value) -> None:
             group.attrs[field.name] = item
 
 
-def write_analysis(path: str | Path, analysis: RunAnalysis) -> None:
-    """Write `analysis` into the run file's /analysis group, replacing an existing one."""
+def analyze_run(run: RunData, settings: AnalysisSettings) -> RunAnalysis:
+    """Analyse a run read by read_run (or an ensemble member read by ensemble.read_member)."""
+    return analyze_snapshots(run.time, run.position, run.velocity, run.radius, drum_radius=run.drum_radius,
+                             drum_width=run.drum_width, angular_velocity=run.angular_velocity,
+                             gravity=run.gravity, settings=settings)
+
+
+def write_run_analysis(group: h5py.Group, analysis: RunAnalysis) -> None:
+    """One run's results into `group`: the RunAnalysis fields, its summary and the flux ratio."""
+    _write_dataclass(group, analysis)
+    _write_dataclass(group.create_group("summary"), analysis.summary())
+    group["mass_flux"].attrs["ratio"] = analysis.mass_flux.ratio
+
+
+@contextlib.contextmanager
+def fresh_analysis_group(path: str | Path):
+    """The run file opened for appending with an empty /analysis group (provenance attributes set),
+    an earlier one deleted; yields the group. RunFileError when the file cannot be written."""
     from warp_tumbler import __version__
 
     path = Path(path)
@@ -134,7 +155,10 @@ def write_analysis(path: str | Path, analysis: RunAnalysis) -> None:
         group.attrs["package_version"] = __version__
         group.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
         group.attrs["command"] = " ".join(sys.argv)
-        _write_dataclass(group, analysis)
-        _write_dataclass(group.create_group("summary"), analysis.summary())
-        mass_flux = group["mass_flux"]
-        mass_flux.attrs["ratio"] = analysis.mass_flux.ratio
+        yield group
+
+
+def write_analysis(path: str | Path, analysis: RunAnalysis) -> None:
+    """Write `analysis` into the run file's /analysis group, replacing an existing one."""
+    with fresh_analysis_group(path) as group:
+        write_run_analysis(group, analysis)
