@@ -5,6 +5,7 @@ Prints what ran, on which device, and accuracy beside speed. (CPU-GPU agreement:
     python benchmarks/bench_dem.py drum  --scene air_5rpm --device cuda:0
     python benchmarks/bench_dem.py large --count 100000 --device cuda:0
     python benchmarks/bench_dem.py anatomy --device cuda:0    # a substep's launch and reductions alone
+    python benchmarks/bench_dem.py ensemble --members 1,4,16,64,256,1024 --device cuda:0
 
 Each prints one JSON line (prefixed 'RESULT ') and, with --out, appends it to a JSON-lines file.
 """
@@ -17,6 +18,7 @@ import math
 import sys
 import time
 
+import numpy as np
 import warp as wp
 
 from bench_common import emit  # noqa: E402  (a sibling script module)
@@ -169,6 +171,59 @@ def bench_large(args):
     }, args.out)
 
 
+# bytes a substep moves per sphere from DRAM, partner gathers taken as cache hits: its own state read
+# (x 24, v 12, w 12, radius/mass/inertia 12, member 4, count 4, x at build 24, overlap 4 + 4) and
+# written (48), its wall springs read and written (72), and per listed partner its index (4) and
+# tangential spring read and written (24)
+SPHERE_BYTES, PARTNER_BYTES = 100 + 48 + 72, 28
+
+
+def bench_ensemble(args):
+    """M drums of a scene in one set of launches (fill seeds 1..M): settled, `warm` s of rotation,
+    then `measure` s timed. Accuracy: member 0 against the same drum run alone (M = 1, first in the
+    list), the largest centre offset / d after the same time (on the CPU 0: bit for bit), and the
+    deepest overlap / d. Floor: SPHERE_BYTES + PARTNER_BYTES per listed partner, per sphere and
+    substep, over --bandwidth."""
+    from warp_tumbler.ensemble import build_ensemble
+
+    alone = None
+    for members in [int(m) for m in args.members.split(",")]:
+        cfg = load_config(args.scene, {"run.substeps_per_launch": args.substeps_per_launch})
+        ensemble = build_ensemble(cfg, members=members)
+        t0 = time.perf_counter()
+        sim = Simulation(cfg, device=args.device, use_graph=not args.no_graph, ensemble=ensemble)
+        fill = sim.settle()
+        settle_wall = time.perf_counter() - t0
+        block_time = sim.plan.block_time
+        warm_blocks = max(1, round(args.warm / block_time))
+        sim.stepper.advance(warm_blocks)
+        sim.stepper.take_max_overlap()
+        blocks = max(1, round(args.measure / block_time))
+        wall = timed_advance(sim.stepper, blocks, args.device)
+        substeps = blocks * sim.plan.substeps_per_block
+        sim.check_flags(during="benchmark")
+        first = sim.state.position.numpy()[sim.member_spheres(0)]
+        if members == 1:
+            alone = first
+        n = sim.model.particle_count
+        listed = float(sim.state.neighbour_count.numpy().mean())
+        floor_s = substeps * n * (SPHERE_BYTES + PARTNER_BYTES * listed) / args.bandwidth
+        simulated = substeps * sim.plan.dt
+        emit({
+            "bench": "ensemble", "scene": args.scene, "device": device_label(args.device), "members": members,
+            "spheres": n, "dt": sim.plan.dt, "substeps_per_launch": sim.plan.substeps_per_block,
+            "settle_sim_s": fill.settle_time, "settle_wall_s": settle_wall, "warm_sim_s": warm_blocks * block_time,
+            "measured_sim_s": simulated, "wall_s": wall, "us_per_substep": 1e6 * wall / substeps,
+            "drum_sim_s_per_wall_s": members * simulated / wall, "particle_substeps_per_s": substeps * n / wall,
+            "floor_us_per_substep": 1e6 * floor_s / substeps, "floor_drum_sim_s_per_wall_s": members * simulated / floor_s,
+            "bandwidth_B_per_s": args.bandwidth, "mean_listed_neighbours": listed, "lanes": sim.stepper.contact_lanes,
+            "member0_offset_from_alone_over_d": (float(np.abs(first - alone).max() / cfg.particles.diameter)
+                                                 if alone is not None else None),
+            "max_overlap_over_d": sim.stepper.take_max_overlap() / cfg.particles.diameter,
+            "stopped_members": len(sim.member_stops),
+        }, args.out)
+
+
 def main(argv=None):
     wp.config.log_level = wp.LOG_ERROR  # no banner or per-module compile lines
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -185,7 +240,14 @@ def main(argv=None):
     g.add_argument("--substeps", type=int, default=2000)
     g.add_argument("--warm", type=float, default=0.06, help="simulated s before timing (bed forms)")
     a = sub.add_parser("anatomy")
-    for q in (d, g, a):
+    e = sub.add_parser("ensemble")
+    e.add_argument("--scene", default="air_5rpm")
+    e.add_argument("--members", default="1,2,4,8,16,32,64,128,256,512,1024", help="comma-separated M, 1 first")
+    e.add_argument("--warm", type=float, default=1.0, help="simulated s of rotation before timing")
+    e.add_argument("--measure", type=float, default=0.5, help="simulated s timed")
+    e.add_argument("--substeps-per-launch", type=int, default=100)
+    e.add_argument("--bandwidth", type=float, default=3.35e12, help="DRAM bandwidth for the floor [B/s] (H100 SXM)")
+    for q in (d, g, a, e):
         q.add_argument("--device", default="cuda:0" if wp.is_cuda_available() else "cpu")
         q.add_argument("--no-graph", action="store_true")
         q.add_argument("--lanes", type=int, default=0, choices=(0, 1, 2, 4, 8, 16),
@@ -200,7 +262,7 @@ def main(argv=None):
 
         for kernel in (dem.dem_substep, dem.dem_substep_lanes):  # each its own ("unique") module
             kernel.module.options["fast_math"] = True
-    {"drum": bench_drum, "large": bench_large, "anatomy": bench_anatomy}[args.what](args)
+    {"drum": bench_drum, "large": bench_large, "anatomy": bench_anatomy, "ensemble": bench_ensemble}[args.what](args)
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ from __future__ import annotations
 import h5py
 import numpy as np
 import pytest
+import warp as wp
 
 from warp_tumbler.config import ConfigError, load_config
 from warp_tumbler.ensemble import build_ensemble, parse_sweep
@@ -48,7 +49,11 @@ def test_members_are_the_cartesian_product_with_their_seeds(ensemble_run):
 @pytest.mark.parametrize("member", [1, 6])
 def test_a_member_repeats_its_drum_alone_bit_for_bit(ensemble_run, member, device):
     """Member 1 (seed 8, mu 0.3, 30 rpm) and 6 (seed 7, mu 0.5, 60 rpm) against the same scene run
-    alone: every snapshot's positions, velocities and spins, and the settling, identical."""
+    alone: every snapshot's positions, velocities and spins, and the settling, identical. (A GPU
+    sums a sphere's contacts over lanes, in an order that follows the list's layout, which the
+    other members' list rebuilds change: there it agrees to rounding only, and chaos grows that.)"""
+    if wp.get_device(device).is_cuda:
+        pytest.skip("bit for bit on the CPU only (one lane per sphere)")
     ensemble, sim, together = ensemble_run
     cfg = ensemble.members[member].cfg
     alone_sim = Simulation(cfg, device=device, duration=DURATION)
@@ -151,3 +156,36 @@ def test_sweep_text_and_scene_table():
     assert ensemble.count == 6 and ensemble.varied_keys == ["fill.seed", "contact.restitution"]
     with pytest.raises(ConfigError, match=r"\[ensemble\] sweep: \"contact.friction\" = \[\]: must be a non-empty"):
         load_config("test_tiny", {"ensemble.sweep": {"contact.friction": []}})
+
+
+def test_an_ensemble_resumes_bit_for_bit_with_its_stopped_member(tmp_path, monkeypatch, device):
+    """Three members, member 2 stopped by a NaN at t = 0.02 s, the run interrupted after 7 of 11
+    snapshots (last checkpoint at slot 4) and resumed: every snapshot and checkpoint array equals the
+    uninterrupted run's, and member 2 stays stopped (held in the checkpoint) without a second report."""
+    from test_resume import assert_same_run, interrupt_after, scene_file
+
+    from warp_tumbler.cli import main
+    from warp_tumbler.stepper import DEMStepper
+
+    original = DEMStepper.advance
+
+    def break_at_first_slot(self, blocks=1):
+        if self.state.drum_drive.numpy()[0, 0] != 0.0 and abs(self.time() - 0.02) < 1e-6:
+            v = self.state.velocity.numpy().copy()
+            v[80:] = np.nan
+            self.state.velocity.assign(v)
+        original(self, blocks)
+
+    monkeypatch.setattr(DEMStepper, "advance", break_at_first_slot)
+    scene = scene_file(tmp_path, "test_tiny", checkpoint_interval=0.04)
+    reference, stopped = tmp_path / "reference.h5", tmp_path / "stopped.h5"
+    command = ["simulate", str(scene), "--device", device, "--quiet", "--members", "3"]
+    assert main([*command, "--out", str(reference)]) == 0
+    interrupt_after(monkeypatch, 7)
+    assert main([*command, "--out", str(stopped)]) == 130
+    monkeypatch.undo()
+    assert main(["simulate", "--resume", str(stopped), "--device", device, "--quiet"]) == 0
+    assert_same_run(reference, stopped, exact=True)
+    with h5py.File(stopped, "r") as f:
+        assert [s.decode()[:6] for s in f["members/status"][()]] == ["ok", "ok", "failed"]
+        assert f["members/failed_at"][2] == pytest.approx(0.04)

@@ -231,6 +231,13 @@ class RunWriter:
         group["failed_at"][member] = time
         self.file.flush()
 
+    def clear_member_stop(self, member: int):
+        """Member `member` runs again (a resumed run goes back before its stop)."""
+        group = self.file["members"]
+        group["status"][member] = b"ok"
+        group["failed_at"][member] = np.nan
+        self.file.flush()
+
     def start_snapshots(self, snapshot_fields: dict):
         """Create the growing datasets and enter SWMR mode (no new objects after this)."""
         g = self.file.require_group("snapshots")

@@ -428,6 +428,16 @@ class RunFile:
                                "number > 0")
         return origin, float(spacing[0])
 
+    def member_stops(self) -> dict[int, tuple[str, float]]:
+        """An ensemble's stopped members: member -> (why, simulated time [s]) from /members."""
+        if "members" not in self.file:
+            return {}
+        group = self.file["members"]
+        status = [s.decode(errors="replace") if isinstance(s, bytes) else str(s) for s in group["status"][()]]
+        failed_at = group["failed_at"][()]
+        return {m: (text.removeprefix("failed: "), float(failed_at[m])) for m, text in enumerate(status)
+                if text != "ok"}
+
     def checkpoint(self) -> tuple[str, dict, dict] | None:
         """read_checkpoint of the file: the newest complete copy, or None."""
         with self.reading():

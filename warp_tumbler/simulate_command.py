@@ -439,6 +439,11 @@ def resume(args: argparse.Namespace, rerun_target, log_every) -> int:
                    if changed or retimed else None)
     logger = open_logger(sim, rerun_target, log_every)
     writer = reopen_writer(path, progress, label, device=device, scene_attrs=scene_attrs)
+    if sim.ensemble is not None:
+        with RunFile(path) as run, run.reading():
+            recorded_stops = run.member_stops()
+        for member in set(recorded_stops) - set(sim.member_stops):
+            writer.clear_member_stop(member)
     return record(sim, writer, logger, rerun_target, out=path, quiet=args.quiet, device=device, resumed=True,
                   async_readout=args.readout == "async")
 
@@ -487,7 +492,7 @@ def restored_simulation(cfg, point, label: str, *, device: str, use_graph: bool,
     """The Simulation of the resumed scene with the checkpoint's state put back; UserError where the
     start file or the checkpoint's arrays no longer fit the scene."""
     from warp_tumbler.errors import UserError
-    from warp_tumbler.run_file import RunFileError
+    from warp_tumbler.run_file import RunFile, RunFileError
     from warp_tumbler.simulation import FillInfo
 
     scene, fill = point.scene, point.fill
@@ -503,6 +508,12 @@ def restored_simulation(cfg, point, label: str, *, device: str, use_graph: bool,
     fill_info = FillInfo(settled=bool(fill["settled"]), settle_time=float(fill["settle_time"]),
                          rms_speed=float(fill["rms_speed"]), seed=int(fill["seed"]))
     sim.restore(point.values, point.progress, fill_info, retimed=retimed)
+    if sim.ensemble is not None:
+        with RunFile(point.path) as run, run.reading():
+            sim.member_stops = run.member_stops()  # stopped before the checkpoint: held in it
+        for member, (why, t) in list(sim.member_stops.items()):
+            if t > float(point.progress["time"]):  # stopped after it: that stretch is run again
+                del sim.member_stops[member]
     return sim
 
 
