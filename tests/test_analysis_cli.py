@@ -175,6 +175,25 @@ def test_file_result_equals_array_api(analyze_cli, run_2rpm):
         assert f["analysis/summary"].attrs["surface_speed_ratio"] == direct.summary().surface_speed_ratio
 
 
+def test_time_window_analyses_those_snapshots_only(analyze_cli, run_2rpm, capsys):
+    """--start/--end: the stored analysis is analyze_snapshots of the snapshots in [start, end];
+    a window with none is a user error naming it."""
+    path, _, _ = run_2rpm
+    run = read_run(path)
+    start, end = float(run.time[5]), float(run.time[-6])
+    assert analyze_cli(["analyze", str(path), "--start", str(start), "--end", str(end)]) == 0
+    kept = (run.time >= start) & (run.time <= end)
+    assert 0 < kept.sum() < run.time.size
+    direct = analyze_snapshots(run.time[kept], run.position[kept], run.velocity[kept], run.radius, drum_radius=R,
+                               drum_width=W, angular_velocity=2.0 * RPM)
+    with h5py.File(path, "r") as f:
+        np.testing.assert_array_equal(f["analysis/surface/angle"][...], direct.surface.angle)
+        assert f["analysis/time"].shape == (kept.sum(),)
+    capsys.readouterr()
+    assert analyze_cli(["analyze", str(path), "--start", str(run.time[-1] + 1.0)]) == 2
+    assert "no snapshot between --start" in capsys.readouterr().err
+
+
 def test_avalanche_peak_speeds(analyze_cli, run_2rpm):
     """Each avalanche's peak surface speed is found, and the mean profile's maximum is far below it.
 

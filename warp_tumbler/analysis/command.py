@@ -35,6 +35,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--strip-alignment", choices=("snapshot", "mean"),
                    help="strip follows each snapshot's bed angle (default) or the mean angle")
     p.add_argument("--box-height", type=float, metavar="M", help="sliding-box height (default d)")
+    p.add_argument("--start", type=float, metavar="T", help="analyse the snapshots from time T [s] on (default: all)")
+    p.add_argument("--end", type=float, metavar="T", help="analyse the snapshots up to time T [s] (default: all)")
     p.add_argument("--surface-band", type=float, metavar="M",
                    help="depth below the surface whose speed is a snapshot's surface speed (default d)")
     p.set_defaults(func=run_analyze)
@@ -43,7 +45,8 @@ def add_cli(subparsers) -> None:
 def settings_from_args(args: argparse.Namespace) -> AnalysisSettings:
     chosen = dict(fit_fraction=args.fit_fraction, strip_width=args.strip_width, sublayer_count=args.sublayers,
                   strip_alignment=args.strip_alignment, box_height=args.box_height, surface_band=args.surface_band,
-                  min_drop=None if args.min_drop_deg is None else math.radians(args.min_drop_deg))
+                  min_drop=None if args.min_drop_deg is None else math.radians(args.min_drop_deg),
+                  start_time=args.start, end_time=args.end)
     return AnalysisSettings(**{k: v for k, v in chosen.items() if v is not None})
 
 

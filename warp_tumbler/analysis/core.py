@@ -72,6 +72,10 @@ class AnalysisSettings:
     """[m] step of the sliding box; default d/20."""
     surface_band: float | None = None
     """[m] depth below the free surface whose centres give a snapshot's surface speed; default d."""
+    start_time: float | None = None
+    """[s] analyse the snapshots from this time on; default the first."""
+    end_time: float | None = None
+    """[s] analyse the snapshots up to this time; default the last."""
 
     def resolved(self, particle_diameter: float) -> "AnalysisSettings":
         """A copy with every default filled in from the particle diameter [m], validated."""
@@ -94,6 +98,8 @@ class AnalysisSettings:
         for name in ("smoothing_length", "grid_spacing", "strip_width", "box_height", "box_step", "surface_band"):
             value = getattr(self, name)
             checks.append((name, value is None or value > 0.0, "> 0"))
+        if self.start_time is not None and self.end_time is not None:
+            checks.append(("end_time", self.end_time > self.start_time, f"> start_time = {self.start_time!r} s"))
         for name, ok, rule in checks:
             if not ok:
                 raise ValueError(f"analysis setting {name} = {getattr(self, name)!r}: must be {rule}")

@@ -120,10 +120,19 @@ def _write_dataclass(group: h5py.Group, value) -> None:
 
 
 def analyze_run(run: RunData, settings: AnalysisSettings) -> RunAnalysis:
-    """Analyse a run read by read_run (or an ensemble member read by ensemble.read_member)."""
-    return analyze_snapshots(run.time, run.position, run.velocity, run.radius, drum_radius=run.drum_radius,
-                             drum_width=run.drum_width, angular_velocity=run.angular_velocity,
-                             gravity=run.gravity, settings=settings)
+    """Analyse a run read by read_run (or an ensemble member read by ensemble.read_member), its
+    snapshots within the settings' start_time and end_time; ValueError if none is."""
+    chosen = np.ones(run.time.size, dtype=bool)
+    if settings.start_time is not None:
+        chosen &= run.time >= settings.start_time - 1e-9
+    if settings.end_time is not None:
+        chosen &= run.time <= settings.end_time + 1e-9
+    if not chosen.any():
+        raise ValueError(f"no snapshot between --start {settings.start_time} s and --end {settings.end_time} s "
+                         f"(the run's are at {run.time[0]:.4g} to {run.time[-1]:.4g} s)")
+    return analyze_snapshots(run.time[chosen], run.position[chosen], run.velocity[chosen], run.radius,
+                             drum_radius=run.drum_radius, drum_width=run.drum_width,
+                             angular_velocity=run.angular_velocity, gravity=run.gravity, settings=settings)
 
 
 def write_run_analysis(group: h5py.Group, analysis: RunAnalysis) -> None:
