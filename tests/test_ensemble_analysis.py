@@ -283,6 +283,11 @@ def test_points_pool_angles_and_report(tmp_path, capsys):
         # and a member is its one-drum file here too (every array: test_members_equal_their_one_drum_runs)
         alone = analyze_run(read_run(members[0][0]), AnalysisSettings())
         np.testing.assert_array_equal(stored["0/surface/angle"][...], alone.surface.angle)
+    # members analysed in worker processes: the same numbers
+    parallel = analyze_ensemble(read_ensemble(path), AnalysisSettings(), jobs=2)
+    serial = analyze_ensemble(read_ensemble(path), AnalysisSettings())
+    for a, b in zip(parallel.points, serial.points):
+        assert a.quantities == b.quantities
     text = (report / "report.md").read_text()
     for png in ("against_drum.rotation_rpm.png", "angles.png"):
         assert (report / png).stat().st_size > 1000 and f"({png})" in text

@@ -35,6 +35,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--strip-alignment", choices=("snapshot", "mean"),
                    help="strip follows each snapshot's bed angle (default) or the mean angle")
     p.add_argument("--box-height", type=float, metavar="M", help="sliding-box height (default d)")
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="ensembles: analyse N members at once in worker processes (default 1)")
     p.add_argument("--start", type=float, metavar="T", help="analyse the snapshots from time T [s] on (default: all)")
     p.add_argument("--end", type=float, metavar="T", help="analyse the snapshots up to time T [s] (default: all)")
     p.add_argument("--surface-band", type=float, metavar="M",
@@ -85,11 +87,13 @@ def run_analyze(args: argparse.Namespace) -> int:
             ensure_matplotlib()  # fail before the work, not after
         except ImportError as e:
             raise UserError(str(e)) from None
+    if args.jobs < 1:
+        raise UserError(f"--jobs {args.jobs}: must be >= 1")
     ensembles = [path for path in args.runs if _is_ensemble(path)]
     results = []
     for path in args.runs:
         if path in ensembles:
-            result = analyze_ensemble_file(path, settings, write=not args.no_write)
+            result = analyze_ensemble_file(path, settings, write=not args.no_write, jobs=args.jobs)
             if args.report:
                 from warp_tumbler.analysis.ensemble_report import write_ensemble_report
 
@@ -130,7 +134,7 @@ def _is_ensemble(path: str) -> bool:
         raise UserError(str(e)) from None
 
 
-def analyze_ensemble_file(path: str, settings: AnalysisSettings, *, write: bool):
+def analyze_ensemble_file(path: str, settings: AnalysisSettings, *, write: bool, jobs: int = 1):
     """Every member of an ensemble run file, the per-point table printed, the results written into
     its /analysis (unless write is False); UserError when /members is damaged or no member could
     be analysed."""
@@ -139,7 +143,7 @@ def analyze_ensemble_file(path: str, settings: AnalysisSettings, *, write: bool)
 
     try:
         ensemble = read_ensemble(path)
-        result = analyze_ensemble(ensemble, settings)
+        result = analyze_ensemble(ensemble, settings, jobs=jobs)
         if not result.used:
             notes = "; ".join(f"member {r.member.index}: {r.note}" for r in result.members[:3])
             more = "; …" if len(result.members) > 3 else ""

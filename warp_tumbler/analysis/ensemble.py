@@ -439,15 +439,28 @@ def point_statistics(ensemble: Ensemble, results, edges: np.ndarray, confidence:
 
 
 def analyze_ensemble(ensemble: Ensemble, settings: AnalysisSettings, confidence: float = CONFIDENCE,
-                     progress=None) -> EnsembleAnalysis:
+                     progress=None, jobs: int = 1) -> EnsembleAnalysis:
     """Analyse every member whose run did not fail (progress(done, total), if given, after each) and
-    gather the points."""
+    gather the points; jobs > 1 analyses that many members at once in worker processes (the same
+    function on the same arrays: the same numbers)."""
     total = len(ensemble.members)
     by_index = {m.index: failed_member(m) for m in ensemble.members if not m.ok}
-    for index, run in member_runs(ensemble, [m.index for m in ensemble.members if m.ok]):
-        by_index[index] = analyze_member(ensemble.members[index], run, settings)
-        if progress is not None:
-            progress(len(by_index), total)
+    runs = member_runs(ensemble, [m.index for m in ensemble.members if m.ok])
+    if jobs > 1:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            pending = {pool.submit(analyze_member, ensemble.members[index], run, settings): index
+                       for index, run in runs}
+            for future in as_completed(pending):
+                by_index[pending[future]] = future.result()
+                if progress is not None:
+                    progress(len(by_index), total)
+    else:
+        for index, run in runs:
+            by_index[index] = analyze_member(ensemble.members[index], run, settings)
+            if progress is not None:
+                progress(len(by_index), total)
     results = [by_index[m] for m in range(total)]
     edges = angle_bin_edges(np.concatenate([pooled_angles(results, "peak_index"),
                                             pooled_angles(results, "trough_index")]))
