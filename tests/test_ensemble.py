@@ -8,6 +8,8 @@ crosses members (their spheres fill the same space).
 
 from __future__ import annotations
 
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -189,3 +191,33 @@ def test_an_ensemble_resumes_bit_for_bit_with_its_stopped_member(tmp_path, monke
     with h5py.File(stopped, "r") as f:
         assert [s.decode()[:6] for s in f["members/status"][()]] == ["ok", "ok", "failed"]
         assert f["members/failed_at"][2] == pytest.approx(0.04)
+
+
+def test_members_spread_over_devices_gather_into_the_one_process_file(tmp_path, device):
+    """simulate --devices DEV,DEV: two processes on member ranges 0:3 and 3:6, their files gathered:
+    every snapshot array, /particles and /members equal the file one process writes (on the CPU
+    bit for bit: the members are independent), and a part left out is refused by name."""
+    from warp_tumbler.cli import main
+    from warp_tumbler.gather import gather_runs
+    from warp_tumbler.errors import UserError
+
+    command = ["simulate", "test_tiny", "--quiet", "--duration", "0.04", "--members", "3",
+               "--sweep", "contact.friction=0.3,0.5"]
+    one, spread = tmp_path / "one.h5", tmp_path / "spread.h5"
+    assert main([*command, "--device", device, "--out", str(one)]) == 0
+    assert main([*command, "--devices", f"{device},{device}", "--out", str(spread)]) == 0
+    assert not list(tmp_path.glob("spread.part*"))
+    with h5py.File(one, "r") as a, h5py.File(spread, "r") as b:
+        assert b.attrs["status"] == "complete" and len(json.loads(b.attrs["gathered_from"])) == 2
+        for group in ("snapshots", "particles", "members"):
+            names = []
+            a[group].visit(lambda n: names.append(n) if isinstance(a[group][n], h5py.Dataset) else None)
+            assert names
+            for name in names:
+                if name != "wall_time":
+                    np.testing.assert_array_equal(a[group][name][()], b[group][name][()], err_msg=f"{group}/{name}")
+        assert b["scene"].attrs["member_count"] == 6 and list(b["members"].attrs["member_range"]) == [0, 6]
+    part = tmp_path / "part.h5"
+    assert main([*command, "--device", device, "--member-range", "0:3", "--out", str(part)]) == 0
+    with pytest.raises(UserError, match=r"members 3..5 are missing"):
+        gather_runs([part], tmp_path / "gathered.h5")

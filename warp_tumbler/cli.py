@@ -21,6 +21,7 @@ from warp_tumbler.errors import Terminated, UserError
 # one line per sub-command module; each defines add_cli(subparsers)
 COMMAND_MODULES = [
     "warp_tumbler.simulate_command",
+    "warp_tumbler.gather",
     "warp_tumbler.analysis",
     "warp_tumbler.view",
     "warp_tumbler.bench",

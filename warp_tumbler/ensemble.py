@@ -44,14 +44,25 @@ class Member:
 
 @dataclass(frozen=True, kw_only=True)
 class Ensemble:
+    """The members of an ensemble run: all of them, or a contiguous range (`member_range`) that one
+    process runs of a larger ensemble (simulate --member-range, --devices; `warp-tumbler gather`
+    joins the parts' files)."""
+
     base: Config
     members: tuple
     sweep: tuple  # ((dotted key, (values, ...)), ...)
     members_per_point: int
+    member_range: tuple | None = None  # (first, stop) of the whole ensemble's members, for a part
+    full_count: int | None = None  # the whole ensemble's member count, for a part
 
     @property
     def count(self) -> int:
         return len(self.members)
+
+    @property
+    def total_count(self) -> int:
+        """Members of the whole ensemble (more than count in a part)."""
+        return self.full_count if self.full_count is not None else len(self.members)
 
     @property
     def configs(self) -> list[Config]:
@@ -65,7 +76,16 @@ class Ensemble:
 
     @property
     def point_count(self) -> int:
-        return len(self.members) // self.members_per_point
+        return len({m.point for m in self.members})
+
+    def part(self, start: int, stop: int) -> Ensemble:
+        """Members start..stop-1 only; ConfigError naming the range if it is not within the ensemble."""
+        count = len(self.members)
+        if not 0 <= start < stop <= count:
+            raise ConfigError(f"--member-range {start}:{stop}: must lie within 0:{count} (the ensemble's "
+                              f"{count} members), first < stop")
+        return dataclasses.replace(self, members=self.members[start:stop], member_range=(start, stop),
+                                   full_count=count)
 
     def describe(self, member: Member) -> str:
         """'member 3 (fill.seed 4, contact.friction 0.3)': what names a member in messages."""
@@ -86,6 +106,29 @@ def parse_sweep(text: str) -> tuple[str, tuple]:
         except ValueError:
             raise ConfigError(f"--sweep {text!r}: {item.strip()!r} is not a number") from None
     return key, tuple(parsed)
+
+
+def parse_member_range(text: str) -> tuple[int, int]:
+    """'8:16' -> (8, 16): members 8 to 15; ConfigError naming the text."""
+    first, sep, stop = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        return int(first), int(stop)
+    except ValueError:
+        raise ConfigError(f"--member-range {text!r}: write FIRST:STOP, e.g. 0:32 for members 0 to 31") from None
+
+
+def split_members(count: int, parts: int) -> list[tuple[int, int]]:
+    """`count` members in `parts` contiguous ranges as even as can be (the first ones one longer)."""
+    parts = max(1, min(parts, count))
+    size, extra = divmod(count, parts)
+    ranges, start = [], 0
+    for k in range(parts):
+        stop = start + size + (1 if k < extra else 0)
+        ranges.append((start, stop))
+        start = stop
+    return ranges
 
 
 def _member_config(base_data: dict, overrides: dict, source: str) -> Config:

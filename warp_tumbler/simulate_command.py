@@ -41,6 +41,13 @@ def add_cli(sub):
                    help="vary a scene key across the ensemble, e.g. --sweep drum.rotation_rpm=2,5,20 --sweep "
                         "contact.friction=0.3,0.5 (the Cartesian product, each point with --members seeds; "
                         "[ensemble] sweep). Keys: drum.rotation_rpm, drum.spin_up_time, particles.count, contact.*")
+    p.add_argument("--member-range", default=None, metavar="FIRST:STOP",
+                   help="run only members FIRST to STOP-1 of the ensemble (one part of it; `warp-tumbler gather` "
+                        "joins the parts' files into one ensemble file)")
+    p.add_argument("--devices", default=None, metavar="DEV,DEV,...",
+                   help="spread the ensemble's members over these devices (e.g. cuda:0,cuda:1), one process each "
+                        "on contiguous member ranges, then gather their files into --out (the parts are kept "
+                        "beside it as OUT.partK.h5 until the gather succeeds)")
     p.add_argument("--resume", type=Path, default=None, metavar="RUN.h5",
                    help="continue RUN.h5 from its last checkpoint, appending the remaining snapshots to it "
                         "(same scene and warp-tumbler version; the same device repeats the run bit for bit)")
@@ -144,6 +151,8 @@ def start_run(args: argparse.Namespace, rerun_target, log_every) -> int:
     if args.fluid_time_step is not None:
         cfg = with_fluid_time_step(cfg, args.fluid_time_step)
     cfg = with_ensemble(cfg, members=args.members, sweeps=args.sweep)
+    if args.devices is not None:
+        return run_on_devices(args, cfg)
     if rerun_target is not None and cfg.ensemble is not None:
         raise UserError("--rerun: not with an ensemble (its drums would be drawn on top of one another); run a "
                         "member alone (the scene with its seed and parameters) to watch it")
@@ -155,7 +164,14 @@ def start_run(args: argparse.Namespace, rerun_target, log_every) -> int:
     out = args.out if args.out is not None else default_output_path(cfg.scene.name)
     check_out(out, overwrite=args.overwrite, make_folder=args.mkdir or args.out is None)
     # everything that can refuse the scene (fill, step limits) runs before the file is created
-    sim = build_simulation(cfg, device=device, use_graph=not args.no_graph)
+    member_range = None
+    if args.member_range is not None:
+        from warp_tumbler.ensemble import parse_member_range
+
+        if cfg.ensemble is None:
+            raise UserError("--member-range: needs an ensemble (--members, --sweep or an [ensemble] table)")
+        member_range = parse_member_range(args.member_range)
+    sim = build_simulation(cfg, device=device, use_graph=not args.no_graph, member_range=member_range)
     # before the run file exists: a viewer that cannot be reached leaves nothing behind
     logger = open_logger(sim, rerun_target, log_every)
     try:
@@ -165,6 +181,59 @@ def start_run(args: argparse.Namespace, rerun_target, log_every) -> int:
         raise UserError(f"--out {out}: cannot create ({e.strerror or e})") from None
     return record(sim, writer, logger, rerun_target, out=out, quiet=args.quiet, device=device,
                   async_readout=args.readout == "async")
+
+
+def run_on_devices(args: argparse.Namespace, cfg) -> int:
+    """simulate --devices: the ensemble's members in contiguous ranges, one `simulate --member-range`
+    process per device, then their files gathered into one ensemble file (gather.py). A part that
+    fails leaves every part's file in place, named, for --resume."""
+    import subprocess
+
+    from warp_tumbler.ensemble import build_ensemble, split_members
+    from warp_tumbler.errors import UserError
+    from warp_tumbler.gather import gather_runs
+    from warp_tumbler.output import default_output_path
+
+    devices = [d.strip() for d in args.devices.split(",") if d.strip()]
+    ensemble = build_ensemble(cfg)
+    if ensemble is None or not devices:
+        raise UserError("--devices: needs an ensemble (--members, --sweep or an [ensemble] table) and at least one "
+                        "device")
+    if args.member_range is not None or args.start_from is not None:
+        raise UserError("--devices: not with --member-range or --start-from (it picks the ranges itself)")
+    out = args.out if args.out is not None else default_output_path(cfg.scene.name)
+    check_out(out, overwrite=args.overwrite, make_folder=args.mkdir or args.out is None)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    ranges = split_members(ensemble.count, len(devices))
+    parts = [out.with_name(f"{out.stem}.part{k}{out.suffix}") for k in range(len(ranges))]
+    command = [sys.executable, "-m", "warp_tumbler.cli", "simulate", args.config or DEFAULT_SCENE, "--quiet",
+               "--overwrite"]
+    if args.members is not None:
+        command += ["--members", str(args.members)]
+    for sweep in args.sweep:
+        command += ["--sweep", sweep]
+    if args.duration is not None:
+        command += ["--duration", str(args.duration)]
+    if args.no_graph:
+        command.append("--no-graph")
+    running = []
+    for (first, stop), device, part in zip(ranges, devices, parts):
+        print(f"warp-tumbler: members {first}..{stop - 1} on {device} -> {part}", file=sys.stderr)
+        running.append(subprocess.Popen([*command, "--device", device, "--member-range", f"{first}:{stop}",
+                                         "--out", str(part)]))
+    codes = [p.wait() for p in running]
+    if any(codes):
+        failed = ", ".join(f"{part} (exit {code})" for part, code in zip(parts, codes) if code)
+        print(f"warp-tumbler simulate: error: a part did not finish: {failed}; every part's file is kept "
+              f"(resume a part with --resume PART, then `warp-tumbler gather {' '.join(map(str, parts))} "
+              f"--out {out}`)", file=sys.stderr)
+        return 1
+    gather_runs(parts, out, overwrite=args.overwrite)
+    for part in parts:
+        part.unlink()
+        part.with_suffix(".xdmf").unlink(missing_ok=True)
+    print(f"warp-tumbler: {ensemble.count} members from {len(parts)} devices gathered into {out}", file=sys.stderr)
+    return 0
 
 
 def with_ensemble(cfg, *, members: int | None, sweeps: list[str]):
@@ -188,7 +257,7 @@ def with_ensemble(cfg, *, members: int | None, sweeps: list[str]):
         raise ConfigError(f"--members/--sweep: {e}") from None
 
 
-def build_simulation(cfg, *, device: str, use_graph: bool):
+def build_simulation(cfg, *, device: str, use_graph: bool, member_range: tuple | None = None):
     """The Simulation of a scene (an ensemble when its [ensemble] table asks for one); what it
     refuses (the members, the fill, the fluid step's limits) is named with the scene file, as
     load_config names what it refuses."""
@@ -197,7 +266,10 @@ def build_simulation(cfg, *, device: str, use_graph: bool):
     from warp_tumbler.simulation import Simulation
 
     try:
-        return Simulation(cfg, device=device, use_graph=use_graph, ensemble=build_ensemble(cfg))
+        ensemble = build_ensemble(cfg)
+        if ensemble is not None and member_range is not None:
+            ensemble = ensemble.part(*member_range)
+        return Simulation(cfg, device=device, use_graph=use_graph, ensemble=ensemble)
     except ConfigError as e:
         raise ConfigError(f"{cfg.source}: {e}") from None
 
@@ -499,7 +571,11 @@ def restored_simulation(cfg, point, label: str, *, device: str, use_graph: bool,
     from warp_tumbler.simulation import FillInfo
 
     scene, fill = point.scene, point.fill
-    sim = build_simulation(cfg, device=device, use_graph=use_graph)
+    member_range = None
+    with RunFile(point.path) as run, run.reading():
+        if "members" in run.file and "member_range" in run.file["members"].attrs:
+            member_range = tuple(int(v) for v in run.file["members"].attrs["member_range"])
+    sim = build_simulation(cfg, device=device, use_graph=use_graph, member_range=member_range)
     if cfg.fill.from_file is not None and sim.speed_limit != float(scene.get("speed_limit", sim.speed_limit)):
         # the start sets the runaway speed (its speeds and overlaps): a changed file would change the run
         raise UserError(f"{label}: [fill] from_file = {cfg.fill.from_file!r} differs from the file the run started "

@@ -633,8 +633,11 @@ class Simulation:
         given and, after settle, how their fills settled; the stops are written as they happen."""
         e, count = self.ensemble, self.member_count
         attrs = {"count": count, "varied": json.dumps(e.varied_keys), "members_per_point": e.members_per_point,
-                 "sweep": json.dumps([[key, list(values)] for key, values in e.sweep])}
+                 "sweep": json.dumps([[key, list(values)] for key, values in e.sweep]),
+                 "ensemble_count": e.total_count,
+                 "member_range": np.array(e.member_range or (0, count), dtype=np.int64)}
         arrays = {
+            "index": np.array([m.index for m in e.members], dtype=np.int64),
             "sphere_start": self.model.member_start.astype(np.int64),
             "point": np.array([m.point for m in e.members], dtype=np.int32),
             "seed": np.array([m.seed for m in e.members], dtype=np.int64),
