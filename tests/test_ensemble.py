@@ -221,3 +221,47 @@ def test_members_spread_over_devices_gather_into_the_one_process_file(tmp_path, 
     assert main([*command, "--device", device, "--member-range", "0:3", "--out", str(part)]) == 0
     with pytest.raises(UserError, match=r"members 3..5 are missing"):
         gather_runs([part], tmp_path / "gathered.h5")
+
+
+class FakeComm:
+    """The part of mpi4py's COMM_WORLD --mpi uses, for one rank of `size` run in this process."""
+
+    def __init__(self, rank, size, codes):
+        self.rank, self.size, self.codes = rank, size, codes
+
+    def Get_rank(self):
+        return self.rank
+
+    def Get_size(self):
+        return self.size
+
+    def Split_type(self, kind):
+        return self
+
+    def gather(self, value, root=0):
+        self.codes[self.rank] = value
+        return [self.codes[r] for r in range(self.size)] if self.rank == root else None
+
+
+def test_mpi_ranks_run_their_parts_and_rank_0_gathers(tmp_path, monkeypatch, device):
+    """--mpi with two ranks (run here one after the other through a stand-in for mpi4py): rank 1 runs
+    members 2..3, rank 0 members 0..1 and then gathers; the file equals one process's."""
+    import sys
+    import types
+
+    from warp_tumbler.cli import main
+
+    codes = {}
+    fake = types.SimpleNamespace(MPI=types.SimpleNamespace(COMM_WORLD=None, COMM_TYPE_SHARED=0))
+    monkeypatch.setitem(sys.modules, "mpi4py", fake)
+    command = ["simulate", "test_tiny", "--quiet", "--duration", "0.04", "--members", "4", "--device", device]
+    out = tmp_path / "mpi.h5"
+    for rank in (1, 0):
+        fake.MPI.COMM_WORLD = FakeComm(rank, 2, codes)
+        assert main([*command, "--mpi", "--out", str(out)]) == 0
+        assert out.exists() == (rank == 0)
+    one = tmp_path / "one.h5"
+    assert main([*command, "--out", str(one)]) == 0
+    with h5py.File(one, "r") as a, h5py.File(out, "r") as b:
+        np.testing.assert_array_equal(a["snapshots/position"][()], b["snapshots/position"][()])
+        np.testing.assert_array_equal(a["members/seed"][()], b["members/seed"][()])

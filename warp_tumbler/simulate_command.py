@@ -48,6 +48,10 @@ def add_cli(sub):
                    help="spread the ensemble's members over these devices (e.g. cuda:0,cuda:1), one process each "
                         "on contiguous member ranges, then gather their files into --out (the parts are kept "
                         "beside it as OUT.partK.h5 until the gather succeeds)")
+    p.add_argument("--mpi", action="store_true",
+                   help="one part of the ensemble per MPI rank (mpirun/srun -n K warp-tumbler simulate ... --mpi; "
+                        "needs mpi4py): rank r runs the r-th member range on GPU (local rank mod GPUs), rank 0 "
+                        "gathers the parts into --out, which every rank must see (a shared folder)")
     p.add_argument("--resume", type=Path, default=None, metavar="RUN.h5",
                    help="continue RUN.h5 from its last checkpoint, appending the remaining snapshots to it "
                         "(same scene and warp-tumbler version; the same device repeats the run bit for bit)")
@@ -153,6 +157,8 @@ def start_run(args: argparse.Namespace, rerun_target, log_every) -> int:
     cfg = with_ensemble(cfg, members=args.members, sweeps=args.sweep)
     if args.devices is not None:
         return run_on_devices(args, cfg)
+    if args.mpi and args.member_range is None:
+        return run_mpi_rank(args, cfg)
     if rerun_target is not None and cfg.ensemble is not None:
         raise UserError("--rerun: not with an ensemble (its drums would be drawn on top of one another); run a "
                         "member alone (the scene with its seed and parameters) to watch it")
@@ -205,7 +211,7 @@ def run_on_devices(args: argparse.Namespace, cfg) -> int:
     check_out(out, overwrite=args.overwrite, make_folder=args.mkdir or args.out is None)
     out.parent.mkdir(parents=True, exist_ok=True)
     ranges = split_members(ensemble.count, len(devices))
-    parts = [out.with_name(f"{out.stem}.part{k}{out.suffix}") for k in range(len(ranges))]
+    parts = part_paths(out, len(ranges))
     command = [sys.executable, "-m", "warp_tumbler.cli", "simulate", args.config or DEFAULT_SCENE, "--quiet",
                "--overwrite"]
     if args.members is not None:
@@ -233,6 +239,60 @@ def run_on_devices(args: argparse.Namespace, cfg) -> int:
         part.unlink()
         part.with_suffix(".xdmf").unlink(missing_ok=True)
     print(f"warp-tumbler: {ensemble.count} members from {len(parts)} devices gathered into {out}", file=sys.stderr)
+    return 0
+
+
+def part_paths(out: Path, count: int) -> list[Path]:
+    return [out.with_name(f"{out.stem}.part{k}{out.suffix}") for k in range(count)]
+
+
+def run_mpi_rank(args: argparse.Namespace, cfg) -> int:
+    """simulate --mpi on one rank: the rank's member range into its part file (its local rank picks
+    the GPU unless --device names one), then rank 0 gathers the parts once every rank is done. MPI
+    launches and places the ranks (mpirun, srun): the members are independent, so the ranks share
+    only a barrier and the gather, through the file system."""
+    from warp_tumbler.ensemble import build_ensemble, split_members
+    from warp_tumbler.errors import UserError
+    from warp_tumbler.gather import gather_runs
+
+    try:
+        from mpi4py import MPI
+    except ImportError:
+        raise UserError("--mpi: needs mpi4py (pip install mpi4py, with an MPI library installed)") from None
+    comm = MPI.COMM_WORLD
+    rank, size = comm.Get_rank(), comm.Get_size()
+    ensemble = build_ensemble(cfg)
+    if ensemble is None or args.out is None:
+        raise UserError("--mpi: needs an ensemble (--members, --sweep or an [ensemble] table) and --out")
+    ranges = split_members(ensemble.count, size)
+    parts = part_paths(args.out, len(ranges))
+    code = 0
+    if rank < len(ranges):
+        device = args.device
+        if device == "auto":
+            local_rank = comm.Split_type(MPI.COMM_TYPE_SHARED).Get_rank()
+            device = pick_device("auto")
+            if device != "cpu":
+                import warp as wp
+
+                device = f"cuda:{local_rank % wp.get_cuda_device_count()}"
+        first, stop = ranges[rank]
+        part_args = argparse.Namespace(**{**vars(args), "mpi": False, "member_range": f"{first}:{stop}",
+                                          "out": parts[rank], "device": device, "overwrite": True, "quiet": True})
+        code = start_run(part_args, None, None)
+    codes = comm.gather(code, root=0)
+    if rank != 0:
+        return code
+    if any(codes):
+        failed = ", ".join(f"{part} (exit {c})" for part, c in zip(parts, codes) if c)
+        print(f"warp-tumbler simulate: error: a rank did not finish: {failed}; every part's file is kept",
+              file=sys.stderr)
+        return 1
+    gather_runs(parts, args.out, overwrite=args.overwrite)
+    for part in parts:
+        part.unlink()
+        part.with_suffix(".xdmf").unlink(missing_ok=True)
+    print(f"warp-tumbler: {ensemble.count} members from {len(parts)} ranks gathered into {args.out}", file=sys.stderr)
     return 0
 
 
