@@ -120,8 +120,10 @@ def _write_gathered(g: h5py.File, files: list[h5py.File], parts: list[Path], row
     for key, value in first["particles"].attrs.items():
         particles.attrs[key] = value
     particles.attrs["count"] = sum(int(f["particles"].attrs["count"]) for f in files)
+    offsets = np.cumsum([0] + [int(f["members"].attrs["count"]) for f in files[:-1]])
     for name in first["particles"]:
-        particles.create_dataset(name, data=np.concatenate([f["particles"][name][()] for f in files]))
+        columns = [f["particles"][name][()] + (offset if name == "member" else 0) for f, offset in zip(files, offsets)]
+        particles.create_dataset(name, data=np.concatenate(columns).astype(first["particles"][name].dtype))
     _gather_members(g, files)
     _gather_fill(g, files)
     _gather_snapshots(g, files, rows)

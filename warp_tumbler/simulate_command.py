@@ -470,6 +470,8 @@ def write_start(sim, writer, progress, *, device: str) -> None:
     checkpoint copies and the growing snapshot datasets."""
     import warp as wp
 
+    import numpy as np
+
     cfg = sim.cfg
     meta = sim.static_metadata()
     writer.write_scene(meta["scene"], toml=cfg.toml_text, resolved=meta["resolved"], source=cfg.source,
@@ -478,6 +480,7 @@ def write_start(sim, writer, progress, *, device: str) -> None:
                            inertia=sim.model.particle_inertia_host, count=sim.model.particle_count,
                            density=cfg.particles.density)
     if sim.ensemble is not None:
+        writer.write_dataset("particles/member", sim.model.particle_member.numpy().astype(np.int32))
         writer.write_members(*sim.member_metadata())
     fill = sim.settle(progress)
     if progress.enabled and progress.tty:

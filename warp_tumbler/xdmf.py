@@ -84,6 +84,8 @@ def build_xdmf(run: RunFile, reference: str) -> ET.Element:
         geometry = ET.SubElement(grid, "Geometry", GeometryType="XYZ")
         _snapshot_slab(geometry, position, k, reference)
         _data_item(_attribute(grid, "radius", "Scalar"), radius, reference)
+        if "particles/member" in run:  # an ensemble: its drums overlap in space; threshold on this
+            _data_item(_attribute(grid, "member", "Scalar"), run.dataset("particles/member"), reference)
         for name, kind, data in attributes:
             _snapshot_slab(_attribute(grid, name, kind), data, k, reference)
     if LIQUID_MIDPLANE in run:
