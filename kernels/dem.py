@@ -284,6 +284,7 @@ def make_dem_substep(block_reduce: bool):
         velocities_out: wp.array(dtype=wp.vec3),
         angular_velocities_out: wp.array(dtype=wp.vec3),
         rebuild_flag: wp.array(dtype=wp.int32),
+        member_rebuild: wp.array(dtype=wp.int32),
         status_flags: wp.array2d(dtype=wp.int32),
     ):
         # block_reduce: one block of lanes per sphere (launch_tiled): lane l takes contact items l,
@@ -386,7 +387,8 @@ def make_dem_substep(block_reduce: bool):
                 if not (wp.isfinite(x_new) and wp.isfinite(v_new) and wp.isfinite(w_new)):
                     status_flags[g, FLAG_NONFINITE] = 1
                 moved = wp.float32(wp.length(x_new - position_at_build[i]))
-                if moved > rebuild_distance:
+                if moved > rebuild_distance:  # this member's list, and the rebuild's conditional node
+                    member_rebuild[g] = 1
                     rebuild_flag[0] = 1
                 if moved > overrun_distance:
                     status_flags[g, FLAG_SKIN_OVERRUN] = 1
@@ -428,8 +430,11 @@ def cell_index(grid: CellGrid, member: int, c: wp.vec3i):
 
 
 @wp.kernel
-def clear_cells(cell_count: wp.array(dtype=wp.int32)):
-    cell_count[wp.tid()] = 0
+def clear_cells(cells_per_member: int, member_rebuild: wp.array(dtype=wp.int32), cell_count: wp.array(dtype=wp.int32)):
+    """Empty the cells of the members whose list is rebuilt."""
+    c = wp.tid()
+    if member_rebuild[c // cells_per_member] != 0:
+        cell_count[c] = 0
 
 
 @wp.kernel
@@ -437,6 +442,7 @@ def bin_spheres(
     grid: CellGrid,
     positions: wp.array(dtype=wp.vec3d),
     member: wp.array(dtype=wp.int32),
+    member_rebuild: wp.array(dtype=wp.int32),
     # outputs
     cell_count: wp.array(dtype=wp.int32),
     cell_members: wp.array2d(dtype=wp.int32),
@@ -444,6 +450,8 @@ def bin_spheres(
 ):
     i = wp.tid()
     g = member[i]
+    if member_rebuild[g] == 0:
+        return
     cell = cell_index(grid, g, cell_of(grid, positions[i]))
     slot = wp.atomic_add(cell_count, cell, 1)
     if slot < cell_members.shape[1]:
@@ -460,6 +468,7 @@ def build_neighbour_list(
     positions: wp.array(dtype=wp.vec3d),
     radius: wp.array(dtype=float),
     member: wp.array(dtype=wp.int32),
+    member_rebuild: wp.array(dtype=wp.int32),
     skin: float,
     old_partner: wp.array2d(dtype=wp.int32),
     old_count: wp.array(dtype=wp.int32),
@@ -475,12 +484,15 @@ def build_neighbour_list(
     contact's tangential spring over from the old list (contact history survives rebuilds).
 
     The list is sorted by partner index: atomics fill the cells in any order on a GPU, and a
-    fixed order of the force sum keeps runs reproducible bit for bit.
+    fixed order of the force sum keeps runs reproducible bit for bit. Only the members whose
+    list is due are rebuilt: in an ensemble one member's motion does not rebuild the others'.
     """
     i = wp.tid()
+    g = member[i]
+    if member_rebuild[g] == 0:
+        return
     x = positions[i]
     r = radius[i]
-    g = member[i]
     capacity = new_partner.shape[0]
     cell_capacity = cell_members.shape[1]
     home = cell_of(grid, x)
@@ -523,6 +535,8 @@ def build_neighbour_list(
 
 @wp.kernel
 def adopt_neighbour_list(
+    member: wp.array(dtype=wp.int32),
+    member_rebuild: wp.array(dtype=wp.int32),
     new_partner: wp.array2d(dtype=wp.int32),
     new_count: wp.array(dtype=wp.int32),
     new_spring: wp.array2d(dtype=wp.vec3),
@@ -530,16 +544,24 @@ def adopt_neighbour_list(
     partner: wp.array2d(dtype=wp.int32),
     count: wp.array(dtype=wp.int32),
     spring: wp.array2d(dtype=wp.vec3),
-    rebuild_flag: wp.array(dtype=wp.int32),
 ):
     """Copy the freshly built list over the live one (graphs cannot swap array pointers)."""
     i = wp.tid()
+    if member_rebuild[member[i]] == 0:
+        return
     n = new_count[i]
     count[i] = n
     for k in range(n):
         partner[k, i] = new_partner[k, i]
         spring[k, i] = new_spring[k, i]
-    if i == 0:
+
+
+@wp.kernel
+def finish_rebuild(member_rebuild: wp.array(dtype=wp.int32), rebuild_flag: wp.array(dtype=wp.int32)):
+    """Every due list is rebuilt: lower the members' flags and the conditional node's."""
+    g = wp.tid()
+    member_rebuild[g] = 0
+    if g == 0:
         rebuild_flag[0] = 0
 
 

@@ -243,6 +243,8 @@ class DemState:
     step_counter (1,) int64: substeps since t = 0 (the drums' clock).
     drum_drive (M, 2): each member's [target angular velocity rad/s, spin-up time s];
     member_active (M,) int32: 0 holds a member still (settled while others settle, or stopped);
+    member_rebuild (M,) int32: 1 where a member's neighbour list is due for a rebuild (rebuild_flag (1,):
+    where any is, the graph's conditional node);
     status_flags (M, STATUS_FLAG_COUNT) int32: each member's device flags.
     """
 
@@ -262,6 +264,7 @@ class DemState:
     member_active: wp.array
     max_overlap: wp.array  # largest overlap seen by each sphere since the last reset [m]
     rebuild_flag: wp.array
+    member_rebuild: wp.array
     status_flags: wp.array
 
     # arrays a checkpoint must hold to restart exactly
@@ -306,5 +309,6 @@ def make_state(model: DemModel, position: np.ndarray, velocity: np.ndarray | Non
         member_active=wp.ones(model.member_count, dtype=wp.int32, device=device),
         max_overlap=wp.zeros(n, dtype=float, device=device),
         rebuild_flag=wp.ones(1, dtype=wp.int32, device=device),
+        member_rebuild=wp.ones(model.member_count, dtype=wp.int32, device=device),
         status_flags=wp.zeros((model.member_count, dem_kernels.STATUS_FLAG_COUNT), dtype=wp.int32, device=device),
     )

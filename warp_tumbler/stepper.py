@@ -50,18 +50,18 @@ CONTACT_THREADS_BUDGET = 65536
 
 
 def contact_lanes(particle_count: int, device) -> int:
-    """Threads per sphere in dem_substep: as many as fit (up to 16) while lanes x spheres stays
-    within CONTACT_THREADS_BUDGET, else one. A small bed cannot fill a GPU, and one thread's walk
-    over its ~10 contacts is a long dependent chain, so lanes pay there; in a large drum the idle
-    lanes only cost issue slots. The budget puts the switch near where 16 lanes' work equals one
-    lane's latency (docs/BENCHMARKS.md, DEM). One lane is a plain launch of one thread per sphere
-    (kernels/dem.py make_dem_substep); the CPU always gets it (a CPU block is one lane anyway)."""
+    """Threads per sphere in dem_substep: 16 while 16 x spheres stays within CONTACT_THREADS_BUDGET,
+    else one. A small bed cannot fill a GPU, and one thread's walk over its ~10 contacts is a long
+    dependent chain, so lanes pay there; in a large drum the idle lanes only cost issue slots. The
+    budget puts the switch near where 16 lanes' work equals one lane's latency (docs/BENCHMARKS.md,
+    DEM). Fewer lanes than 16 make blocks of 2 to 8 threads, one block per sphere, and so many
+    small blocks that the SMs' block slots run out first (an ensemble of 64 drums at 2 lanes ran 2.5x
+    slower than 128 at one: docs/BENCHMARKS.md, Ensembles). One lane is a plain launch of one thread
+    per sphere (kernels/dem.py make_dem_substep); the CPU always gets it (a CPU block is one lane anyway)."""
     if not wp.get_device(device).is_cuda:
         return 1
     lanes = dem_kernels.MAX_CONTACT_LANES
-    while lanes > 1 and lanes * particle_count > CONTACT_THREADS_BUDGET:
-        lanes //= 2
-    return lanes
+    return lanes if lanes * particle_count <= CONTACT_THREADS_BUDGET else 1
 
 
 class GraphStepper:
@@ -186,22 +186,31 @@ class DEMStepper(Stepper):
     # -- pieces ---------------------------------------------------------------------------------
 
     def rebuild_neighbours(self):
-        """Build the Verlet list from the primary position buffer, keeping contact springs."""
+        """Build every member's Verlet list from the primary position buffer, keeping contact springs."""
+        self.state.member_rebuild.fill_(1)
+        self.rebuild_due_lists()
+
+    def rebuild_due_lists(self):
+        """Rebuild the lists of the members flagged in member_rebuild (what the graph's conditional
+        node runs when any is), then lower the flags."""
         s, m = self.state, self.model
         wp.launch(dem_kernels.clear_cells, dim=self.cell_count.shape[0], device=self.device,
-                  outputs=[self.cell_count])
+                  inputs=[self.cells.cells_per_member, s.member_rebuild], outputs=[self.cell_count])
         wp.launch(dem_kernels.bin_spheres, dim=m.particle_count, device=self.device,
-                  inputs=[self.cells, s.position, m.particle_member],
+                  inputs=[self.cells, s.position, m.particle_member, s.member_rebuild],
                   outputs=[self.cell_count, self.cell_members, s.status_flags])
         wp.launch(dem_kernels.build_neighbour_list, dim=m.particle_count, device=self.device,
                   inputs=[self.cells, self.cell_count, self.cell_members, s.position, m.particle_radius,
-                          m.particle_member, m.skin,
+                          m.particle_member, s.member_rebuild, m.skin,
                           s.neighbour_partner, s.neighbour_count, s.tangential_spring],
                   outputs=[self.scratch_partner, self.scratch_count, self.scratch_spring,
                            s.position_at_build, s.status_flags])
         wp.launch(dem_kernels.adopt_neighbour_list, dim=m.particle_count, device=self.device,
-                  inputs=[self.scratch_partner, self.scratch_count, self.scratch_spring],
-                  outputs=[s.neighbour_partner, s.neighbour_count, s.tangential_spring, s.rebuild_flag])
+                  inputs=[m.particle_member, s.member_rebuild, self.scratch_partner, self.scratch_count,
+                          self.scratch_spring],
+                  outputs=[s.neighbour_partner, s.neighbour_count, s.tangential_spring])
+        wp.launch(dem_kernels.finish_rebuild, dim=m.member_count, device=self.device,
+                  inputs=[s.member_rebuild, s.rebuild_flag])
 
     def _substep(self, substep_in_block: int, forward: bool):
         s, m = self.state, self.model
@@ -215,7 +224,7 @@ class DEMStepper(Stepper):
                     m.particle_law_table, m.wall_law_table, m.drum, s.drum_drive, s.step_counter,
                     substep_in_block, self.gravity, m.dt, m.rebuild_distance, m.overrun_distance,
                     s.tangential_spring, s.wall_spring, s.max_overlap],
-            outputs=[*dst, s.rebuild_flag, s.status_flags], device=self.device)
+            outputs=[*dst, s.rebuild_flag, s.member_rebuild, s.status_flags], device=self.device)
         if self.contact_lanes > 1:
             wp.launch_tiled(dem_kernels.dem_substep_lanes, dim=[m.particle_count], block_dim=self.contact_lanes,
                             **arguments)
@@ -229,7 +238,7 @@ class DEMStepper(Stepper):
         check = self.model.neighbour_check_interval
         for k in range(substeps):
             if k % check == 0 and k % 2 == 0:
-                wp.capture_if(self.state.rebuild_flag, self.rebuild_neighbours)
+                wp.capture_if(self.state.rebuild_flag, self.rebuild_due_lists)
             self._substep(k, forward=(k % 2 == 0))
         wp.launch(dem_kernels.advance_step_counter, dim=1, device=self.device,
                   inputs=[self.state.step_counter, substeps])
@@ -251,6 +260,7 @@ class DEMStepper(Stepper):
         (a stopped member stays stopped)."""
         arrays = {f"dem/{name}": getattr(self.state, name) for name in self.state.CHECKPOINT_FIELDS}
         arrays["dem/rebuild_flag"] = self.state.rebuild_flag
+        arrays["dem/member_rebuild"] = self.state.member_rebuild
         arrays["dem/max_overlap"] = self.state.max_overlap
         if self.model.member_count > 1:
             arrays["dem/member_active"] = self.state.member_active
