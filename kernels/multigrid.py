@@ -389,6 +389,14 @@ def coarse_end_packing(shapes: list[tuple[int, int, int]]) -> tuple[list[dict], 
     return offsets, -(-cursor // PACK_GRANULE) * PACK_GRANULE
 
 
+def block_tile_floats(device, floats: int) -> int:
+    """Size of the shared tile the block kernel is compiled with, for a packed buffer of ``floats``
+    float32: that size on CUDA (the tile is the kernel's dynamic shared memory); on the CPU the whole
+    block arena, whatever the levels (a CPU tile is a view of the fixed arena: its size costs nothing,
+    and every grid then shares one compiled kernel per block size instead of one per buffer size)."""
+    return floats if device.is_cuda else CPU_BLOCK_ARENA_BYTES // 4
+
+
 def block_shared_bytes_limit(device, lanes: int) -> int:
     """Bytes of shared tiles one block may allocate: on CUDA the device's opt-in maximum per block
     (Warp raises a kernel's dynamic shared memory to what its tiles need, warp/_src/context.py

@@ -391,6 +391,18 @@ def test_shared_layout_fits_its_block_to_the_device(device, monkeypatch):
     assert_same_as_separate(layout_results(("separate", "shared"), {}, device), "shared", device)
 
 
+def test_the_cpu_compiles_one_block_kernel_for_every_grid(device):
+    """On the CPU the coarse-end block's tile is compiled at the whole block arena (a view of Warp's
+    fixed CPU arena, whatever its size), so grids whose packed coarse ends differ in size share one
+    kernel; on CUDA the tile is the packed size (dynamic shared memory). The bits are those of the
+    separate layout either way (test_shared_multigrid_layout_matches_separate)."""
+    solvers = [PressureSolver(FluidGrid(shape=shape, spacing=1e-3), options=PressureOptions(method="multigrid"),
+                              device=device) for shape in ((20, 13, 9), (28, 28, 20), (34, 34, 8))]
+    assert len({s.block_shared_bytes for s in solvers}) == 3
+    kernels = {id(s._block_kernel) for s in solvers}
+    assert len(kernels) == (3 if wp.get_device(device).is_cuda else 1)
+
+
 # --- the dots: block partials summed in a fixed order (kernels/pressure.py PARTIALS) ------------
 
 

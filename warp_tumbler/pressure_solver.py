@@ -255,7 +255,7 @@ class PressureSolver:
                 f"levels {shapes} need {self.block_shared_bytes} B of shared memory, more than the {limit} B one block of "
                 f"{self._block_lanes} lanes can have on {self.device}; lower coarse_block_cells, or leave it None to fit the device"
             )
-        self._block_kernel = mgk.shared_coarse_vcycle(floats, self._block_lanes)
+        self._block_kernel = mgk.shared_coarse_vcycle(mgk.block_tile_floats(self.device, floats), self._block_lanes)
         self._packed = wp.zeros(floats, dtype=wp.float32, device=self.device)
         layouts = []
         for index, (shape, offset) in enumerate(zip(shapes, offsets)):
