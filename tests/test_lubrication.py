@@ -9,6 +9,7 @@ reach, and one coarse liquid bounce of Gondret et al. (2002) (warp_tumbler/bounc
 
 import dataclasses
 import math
+import types
 
 import numpy as np
 import pytest
@@ -234,23 +235,27 @@ def test_lubrication_needs_a_liquid():
 
 def lubrication_ode(*, gap0, speed0, accel, mass, viscosity, radius, min_gap, cutoff, t_end, dt):
     """RK4 of m dv/dt = m a - c(gap) v, d gap/dt = -v, c = 6 pi mu R^2 (1/max(gap, min_gap) - 1/cutoff)
-    inside 0 < gap < cutoff (v = approach speed). Returns times, gaps, speeds (stops at contact)."""
-    def rhs(y):
-        g, v = y
-        c = film_force(g, 1.0, radius, min_gap, cutoff, viscosity)
-        return np.array([-v, accel - c * v / mass])
+    inside 0 < gap < cutoff (v = approach speed). Returns times, gaps, speeds (stops at contact).
+    Scalar float64 arithmetic in the order of film_force and of the vector form y + dt k (numpy per
+    step made the ~3e5 steps take half a minute)."""
+    coefficient = 6.0 * np.pi * viscosity * radius**2  # film_force's factor of (1/max(gap, min_gap) - 1/cutoff) v
 
-    y = np.array([gap0, speed0])
-    out = [(0.0, *y)]
+    def rhs(g, v):
+        c = coefficient * 1.0 * max(1.0 / max(g, min_gap) - 1.0 / cutoff, 0.0) if 0.0 < g < cutoff else 0.0
+        return -v, accel - c * v / mass
+
+    g, v = float(gap0), float(speed0)
+    out = [(0.0, g, v)]
     t = 0.0
-    while t < t_end and y[0] > 0.0:
-        k1 = rhs(y)
-        k2 = rhs(y + 0.5 * dt * k1)
-        k3 = rhs(y + 0.5 * dt * k2)
-        k4 = rhs(y + dt * k3)
-        y = y + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    while t < t_end and g > 0.0:
+        k1g, k1v = rhs(g, v)
+        k2g, k2v = rhs(g + 0.5 * dt * k1g, v + 0.5 * dt * k1v)
+        k3g, k3v = rhs(g + 0.5 * dt * k2g, v + 0.5 * dt * k2v)
+        k4g, k4v = rhs(g + dt * k3g, v + dt * k3v)
+        g = g + dt / 6.0 * (k1g + 2 * k2g + 2 * k3g + k4g)
+        v = v + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
         t += dt
-        out.append((t, *y))
+        out.append((t, g, v))
     return np.array(out).T
 
 
@@ -321,6 +326,88 @@ def test_rebound_speed_is_read_off_the_wall_after_the_contact():
     assert speed_at_gap_after_contact(gap, velocity, again, 3, 30 * um) == 0.0
 
 
+class ReplayedBounce:
+    """A stand-in for the Simulation that bounce.bounce_trace drives: its block ends replay a given
+    series of gaps [m], velocities [m/s] and overlaps [m] of the sphere (driving it changes nothing)."""
+
+    class Array:
+        def __init__(self):
+            self.value = np.zeros((1, 3))
+
+        def numpy(self):
+            return self.value.copy()
+
+        def assign(self, value):
+            pass
+
+        def zero_(self):
+            pass
+
+    def __init__(self, radius, gaps, velocities, overlaps, block_time):
+        self.radius, self.gaps, self.velocities, self.overlaps = radius, gaps, velocities, overlaps
+        self.block_time, self.blocks = block_time, 0
+        self.state = self.stepper = self
+        self.position, self.velocity, self.angular_velocity = self.Array(), self.Array(), self.Array()
+        self.plan = types.SimpleNamespace(fluid_dt=block_time / 2, dt=block_time / 20)
+        self.grid = types.SimpleNamespace(shape=(1, 1, 1))
+
+    def advance(self, blocks):
+        k = min(self.blocks, len(self.gaps) - 1)
+        self.position.value[0, 2] = self.radius + self.gaps[k]
+        self.velocity.value[0, 2] = self.velocities[k]
+        self.blocks += blocks
+
+    def take_max_overlap(self):
+        return self.overlaps[min(self.blocks - 1, len(self.gaps) - 1)]
+
+    def check_flags(self, during):
+        pass
+
+
+@pytest.mark.parametrize("rebound, leave, apex", [(0.3, 0.006, 0.1), (0.3, 0.001, 0.004), (0.0, 0.0, 0.0)])
+def test_a_bounce_stopped_once_its_rebound_is_read_reads_what_the_whole_run_reads(rebound, leave, apex):
+    """BounceSetup(stop_once_read=True) ends the trace at the first block end off the wall at the read
+    gap (0.005 d): U_in, U_out, the contact speed and St are those of the whole trace (up to the
+    rebound's apex). Replayed: a rebound at `rebound` x U from a last block in contact that ends at
+    `leave` d (0.006: already past the read gap, but in contact during the block: not yet the
+    rebound) braked to its apex at `apex` d; one that turns back below the read gap (U_out 0); and
+    a sphere that stays on the wall (no rebound)."""
+    from warp_tumbler.bounce import GONDRET_CASES, BounceSetup, bounce_result, bounce_trace
+
+    case = GONDRET_CASES[0]
+    d, u = case.diameter, case.impact_speed
+    block = 0.002 * d / u  # the sphere moves 0.002 d per block at U
+    approach = np.arange(2.5 * d, 0.0, -u * block)
+    contact = np.array([-0.002, -0.004, leave]) * d  # block ends of the three blocks in contact
+    contact_overlap = np.array([0.002, 0.004, 0.001]) * d
+    if rebound > 0.0:  # leaving at rebound x U, braked to its apex at `apex` d
+        speed_out = rebound * u
+        decel = speed_out**2 / (2.0 * (apex - leave) * d)
+        t = np.arange(1, int(speed_out / decel / block) + 3) * block
+        away = leave * d + speed_out * t - 0.5 * decel * t**2
+        away_speed = speed_out - decel * t
+    else:  # held on the wall
+        away, away_speed = np.zeros(200), np.zeros(200)
+    gaps = np.concatenate([approach, contact, away])
+    velocities = np.concatenate([np.full(approach.size, -u), [-0.5 * u, 0.0, 1.1 * rebound * u], away_speed])
+    overlaps = np.concatenate([np.zeros(approach.size), contact_overlap, np.zeros(away.size)])
+    results = []
+    for stop in (False, True):
+        setup = BounceSetup(stop_once_read=stop)
+        sim = ReplayedBounce(0.5 * d, gaps, velocities, overlaps, block)
+        times, gap, speed, touched, simulated = bounce_trace(sim, case, setup)
+        results.append((len(times), bounce_result(sim, case, setup, times=times, gaps=gap, speeds=speed,
+                                                  touched_at=touched, simulated_time=simulated, wall_time=0.0)))
+    (whole_blocks, whole), (stopped_blocks, stopped) = results
+    assert whole.touched and stopped.touched and whole.impact_speed == pytest.approx(u)
+    for name in ("impact_speed", "rebound_speed", "contact_speed", "speed_at_two_cells", "stokes"):
+        assert getattr(stopped, name) == getattr(whole, name), name
+    if apex > BounceSetup().rebound_read_gap:
+        assert 0.9 * rebound * u < whole.rebound_speed < rebound * u and stopped_blocks < 0.5 * whole_blocks
+    else:
+        assert whole.rebound_speed == 0.0 and stopped_blocks == whole_blocks
+
+
 def test_no_rebound_below_stokes_10_in_liquid(device):
     """Gondret's St = 27 case (6 mm steel in 0.1 Pa s oil) with the oil 3.5 times more viscous, St = 7.5:
     driven at 0.52 m/s to a gap of d/2, then free, d/h = 4 (28 x 28 x 20 cells). With lubrication the
@@ -336,7 +423,9 @@ def test_no_rebound_below_stokes_10_in_liquid(device):
     viscous = dataclasses.replace(base, viscosity=0.35, reynolds=base.reynolds * 0.1 / 0.35,
                                   stokes=base.stokes * 0.1 / 0.35)
     wet = run_bounce(viscous, BounceSetup(cells_per_diameter=4.0, lubrication=True), device=device)
-    grid_only = run_bounce(viscous, BounceSetup(cells_per_diameter=4.0, lubrication=False), device=device)
+    # the rebounding run ends once its U_out is read: all asserted of it is read by then
+    grid_only = run_bounce(viscous, BounceSetup(cells_per_diameter=4.0, lubrication=False, stop_once_read=True),
+                           device=device)
     assert wet.stokes == pytest.approx(7.5, abs=0.5) and wet.touched and grid_only.touched
     assert wet.rebound_speed < 0.01 * wet.impact_speed < grid_only.rebound_speed
     assert wet.contact_speed < 0.2 * grid_only.contact_speed
@@ -353,7 +442,7 @@ def test_gondret_stokes_27_rebounds_at_coarse_resolution(device):
     from warp_tumbler.bounce import GONDRET_CASES, BounceSetup, experimental_restitution_ratio, run_bounce
 
     case = GONDRET_CASES[0]
-    result = run_bounce(case, BounceSetup(cells_per_diameter=4.0, lubrication=True), device=device)
+    result = run_bounce(case, BounceSetup(cells_per_diameter=4.0, lubrication=True, stop_once_read=True), device=device)
     assert result.touched
     assert abs(result.restitution_ratio / experimental_restitution_ratio(case.stokes) - 1.0) < 0.15
 
@@ -371,7 +460,7 @@ def test_gondret_stokes_100_rebounds_as_measured_with_body_retraction(device):
                                      with_towed_body_retraction)
 
     case = GONDRET_CASES[1]
-    setup = with_towed_body_retraction(case, BounceSetup(cells_per_diameter=4.0, lubrication=True))
+    setup = with_towed_body_retraction(case, BounceSetup(cells_per_diameter=4.0, lubrication=True, stop_once_read=True))
     assert setup.overrides["liquid.body_retraction"] == pytest.approx(1.076, abs=0.01)
     result = run_bounce(case, setup, device=device)
     expected = experimental_restitution_ratio(case.stokes)
@@ -385,12 +474,13 @@ def test_gondret_stokes_27_rebounds_as_measured_with_the_experiments_roughness(d
     seed's coupling and [liquid] body_retraction at the towed sphere's zero (0.54 h): e/e_dry 0.259 read 0.005 d off the
     wall (measured), against the experiment's exp(-35/27) = 0.274; d/h 8 gives 0.278 and d/h 4 0.176
     (docs/VALIDATION.md). Bound: within 15% of the experiment, as for St 100; far from
-    the 0.48 the sphere leaves the wall with, before the outbound film. About a minute on the CPU."""
+    the 0.48 the sphere leaves the wall with, before the outbound film. About 50 s on the CPU."""
     from warp_tumbler.bounce import (GONDRET_CASES, BounceSetup, experimental_restitution_ratio, run_bounce,
                                      with_towed_body_retraction)
 
     case = GONDRET_CASES[0]
-    setup = BounceSetup(cells_per_diameter=6.0, lubrication=True, overrides={"lubrication.min_gap_fraction": 1.0e-4})
+    setup = BounceSetup(cells_per_diameter=6.0, lubrication=True, overrides={"lubrication.min_gap_fraction": 1.0e-4},
+                        stop_once_read=True)
     setup = with_towed_body_retraction(case, setup)
     assert setup.overrides["liquid.body_retraction"] == pytest.approx(0.544, abs=0.01)
     result = run_bounce(case, setup, device=device)

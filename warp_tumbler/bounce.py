@@ -14,7 +14,8 @@ where the spring is still pushing, before the outbound film has braked the spher
 within one fluid step of the separation); that reading depended on where the block ends fell
 (docs/VALIDATION.md, the Gondret bounces). A run stops at the rebound's apex, once the
 rebounding sphere is back at the release gap, `after_contact_time` after the first contact (U_out
-comes soon after the contact), or `free_time` after release.
+comes soon after the contact), or `free_time` after release; with `stop_once_read`, as soon as U_out
+is read.
 
 Experiment: Gondret et al.'s e/e_dry for all materials and liquids collapse onto one master curve of
 St; docs/METHOD.md gives its fit e/e_dry ~ exp(-35/St) (the form of Legendre et al. 2006), no rebound below
@@ -89,6 +90,10 @@ class BounceSetup:
     free_time: float = 6.0  # longest simulated time after release, in d / U
     after_contact_time: float = 1.0  # longest simulated time after the first contact, in d / U
     rebound_read_gap: float = 0.005  # U_out is read when the rebounding sphere is back at this gap
+    # end the run as soon as U_out is read (the sphere off the wall at rebound_read_gap after the
+    # contact): U_out, U_in and the contact speed are those of the whole run, while
+    # peak_rebound_speed and rebound_gap then cover the rebound only up to there
+    stop_once_read: bool = False
     overrides: dict = field(default_factory=dict)  # extra scene keys, "section.key" -> value
 
 
@@ -195,8 +200,8 @@ def run_bounce(case: GondretCase, setup: BounceSetup, *, device: str) -> BounceR
 def bounce_trace(sim, case: GondretCase, setup: BounceSetup) -> tuple[list, list, list, list, float]:
     """Drive the sphere at U towards the wall until the release height, then let it go and record
     (times [s], gaps [m], vertical velocities [m/s], touching or not) once per block, until the
-    rebound's apex, its leaving the wall's neighbourhood, or the time after contact or free fall
-    is up; last the simulated time reached [s]."""
+    rebound's apex, its leaving the wall's neighbourhood, the time after contact or free fall is
+    up, or (setup.stop_once_read) U_out is read; last the simulated time reached [s]."""
     d, r, u = case.diameter, 0.5 * case.diameter, case.impact_speed
     stepper, state = sim.stepper, sim.state
     drive = np.array([[0.0, 0.0, -u]], dtype=np.float32)
@@ -236,6 +241,8 @@ def bounce_trace(sim, case: GondretCase, setup: BounceSetup) -> tuple[list, list
                 break  # the rebound has left the wall's neighbourhood: U_out is behind it
             if t >= first_contact + setup.after_contact_time * d / u:
                 break
+            if setup.stop_once_read and not touched and z - r >= setup.rebound_read_gap * d:
+                break  # U_out is read: speed_at_gap_after_contact looks no further than this block end
         if t >= free_until:
             break
     return times, gaps, speeds, touched_at, t
