@@ -55,7 +55,14 @@ def test_spheres_take_back_what_their_markers_gave_and_the_inside_liquid_returns
 
 
 def speed_at(result, time):
+    assert result["time"][0] <= time <= result["time"][-1]  # read between two snapshots, never held at the last
     return float(np.interp(time, result["time"], result["speed"]))
+
+
+# settling_container_scene rounds a duration to whole snapshot intervals (0.014-0.038 s here): from
+# 0.185 s that keeps the snapshot after 0.18 s (speed_at checks it is there), so the speed read at
+# 0.18 s is the one of a longer run, bit for bit
+READ_DURATION = 0.185
 
 
 def test_settling_speed_converges_as_the_fluid_step_shrinks(device):
@@ -70,8 +77,8 @@ def test_settling_speed_converges_as_the_fluid_step_shrinks(device):
     coupling moves it 23% (H100, docs/COUPLING.md)."""
     case = TEN_CATE_CASES["E3"]
     numbers = (0.08, 0.04, 0.02)
-    runs = [settle_in_container(case, device=device, cells_per_diameter=4.0, viscous_number=number, duration=0.2)
-            for number in numbers]
+    runs = [settle_in_container(case, device=device, cells_per_diameter=4.0, viscous_number=number,
+                                duration=READ_DURATION) for number in numbers]
     for r, number in zip(runs, numbers):
         assert r["viscous_number"] == pytest.approx(number, rel=1e-3)
     speeds = [speed_at(r, 0.18) for r in runs]
@@ -96,7 +103,7 @@ def test_rk3_settling_speed_barely_moves_with_a_four_times_larger_step(device):
     case = TEN_CATE_CASES["E3"]
     rk3 = {"time_scheme": "rk3", "cfl_number": 1.7}
     runs = {(number, container): settle_in_container(case, device=device, cells_per_diameter=4.0,
-                                                     viscous_number=number, duration=0.2,
+                                                     viscous_number=number, duration=READ_DURATION,
                                                      liquid={**rk3, "container": container})
             for number, container in ((0.16, "drum"), (0.04, "drum"), (0.16, "box"))}
     speeds = {key: speed_at(r, 0.18) for key, r in runs.items()}

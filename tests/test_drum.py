@@ -78,10 +78,16 @@ def tiny(device, use_graph=True, seed=None):
     return sim, snaps
 
 
-def test_same_seed_same_run_and_graph_equals_eager(device):
+@pytest.fixture(scope="module")
+def tiny_run(device):
+    """tiny(device): test_tiny for 0.1 s from its seed's fill, graph captured, snapshots in order."""
+    return tiny(device)
+
+
+def test_same_seed_same_run_and_graph_equals_eager(device, tiny_run):
     """Reproducible from the seed (identical arrays), and the captured graph replays exactly the
     launches of eager stepping; another seed gives another fill."""
-    _, a = tiny(device)
+    _, a = tiny_run
     _, b = tiny(device)
     _, c = tiny(device, use_graph=False)
     _, other = tiny(device, seed=8)
@@ -104,17 +110,16 @@ def test_plan_puts_snapshots_on_block_ends():
             (cfg.run.duration - cfg.output.record_start) / cfg.output.snapshot_interval + 1, abs=1)
 
 
-def test_overlapped_snapshot_writes_record_the_same_run(device):
+def test_overlapped_snapshot_writes_record_the_same_run(device, tiny_run):
     """run(overlap_writes=True) hands each snapshot over after the next slot is launched (the
-    simulate command's writer); the snapshots must be the very arrays of the in-order run."""
+    simulate command's writer); the snapshots must be the very arrays of the in-order run (tiny_run:
+    the same scene, overlap_writes=False)."""
     cfg = load_config("test_tiny", {"run.duration": 0.1})
-    recorded = []
-    for overlap in (False, True):
-        sim = Simulation(cfg, device=device)
-        sim.settle()
-        snaps = []
-        sim.run(on_snapshot=snaps.append, overlap_writes=overlap)
-        recorded.append(snaps)
+    sim = Simulation(cfg, device=device)
+    sim.settle()
+    snaps = []
+    sim.run(on_snapshot=snaps.append, overlap_writes=True)
+    recorded = [tiny_run[1], snaps]
     assert len(recorded[0]) == len(recorded[1]) == sim.plan.snapshot_count
     for a, b in zip(*recorded):
         assert a["time"] == b["time"]

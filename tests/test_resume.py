@@ -2,12 +2,16 @@
 a run killed with SIGKILL keeps every finished snapshot and resumes, a crash while a checkpoint is
 written leaves the other copy whole, and a file that cannot be resumed is refused."""
 
+import contextlib
+import io
 import json
 import re
+import shutil
 import signal
 import subprocess
 import sys
 import time
+import types
 from pathlib import Path
 
 import h5py
@@ -83,15 +87,13 @@ def test_dry_resume_repeats_the_run_bit_for_bit(tmp_path, monkeypatch, device):
     assert_same_run(reference, stopped, exact=True)
 
 
-def test_liquid_resume_repeats_the_run(tmp_path, monkeypatch, device):
+def test_liquid_resume_repeats_the_run(tmp_path, monkeypatch, device, liquid_runs):
     """test_liquid_tiny (0.04 s, a checkpoint every 0.02 s), stopped after 4 of 5 snapshots and
     resumed from slot 2. On the CPU the resumed run is bit for bit the uninterrupted one (the
     checkpoint holds both ping-pong liquid fields' successor, the pressure warm start, the solver
     records; the CPU's atomics run in order), measured so. On a GPU the spreading's atomics add in
     any order: there the bound is float32 round-off grown over 0.02 s, 1e-4 relative."""
-    scene = scene_file(tmp_path, "test_liquid_tiny", checkpoint_interval=0.02)
-    reference, stopped = tmp_path / "reference.h5", tmp_path / "stopped.h5"
-    assert main(["simulate", str(scene), "--device", device, "--out", str(reference), "--quiet"]) == 0
+    scene, reference, stopped = liquid_runs.scene, liquid_runs.reference, tmp_path / "stopped.h5"
     interrupt_after(monkeypatch, 4)
     assert main(["simulate", str(scene), "--device", device, "--out", str(stopped), "--quiet"]) == 130
     monkeypatch.undo()
@@ -275,7 +277,30 @@ def fail_after(monkeypatch, count, *, fluid_time_step, once=False):
     monkeypatch.setattr(RunWriter, "write_snapshot", write_then_fail)
 
 
-def test_resume_at_a_shorter_fluid_step_goes_on_from_the_checkpoint(tmp_path, monkeypatch, device, capsys):
+@pytest.fixture(scope="module")
+def liquid_runs(tmp_path_factory, device):
+    """test_liquid_tiny with a checkpoint every 0.02 s (0.04 s, 1 ms fluid step), run once each way
+    for the tests below: `reference` uninterrupted; `stopped` stopped by a fluid-step error (0.5 ms
+    suggested) once 4 snapshots are in the file (fail_after), its checkpoint at slot 2, with what
+    the command said on stderr (`stopped_err`). A test that resumes a stopped run works on a copy
+    (copy_of): the file that running the same command again would write."""
+    folder = tmp_path_factory.mktemp("liquid_runs")
+    scene = scene_file(folder, "test_liquid_tiny", checkpoint_interval=0.02)
+    reference, stopped = folder / "reference.h5", folder / "stopped.h5"
+    assert main(["simulate", str(scene), "--device", device, "--out", str(reference), "--quiet"]) == 0
+    err = io.StringIO()
+    with pytest.MonkeyPatch.context() as patch, contextlib.redirect_stderr(err):
+        fail_after(patch, 4, fluid_time_step=5.0e-4)
+        assert main(["simulate", str(scene), "--device", device, "--out", str(stopped), "--quiet"]) == 1
+    return types.SimpleNamespace(scene=scene, reference=reference, stopped=stopped, stopped_err=err.getvalue())
+
+
+def copy_of(path: Path, target: Path) -> Path:
+    shutil.copyfile(path, target)
+    return target
+
+
+def test_resume_at_a_shorter_fluid_step_goes_on_from_the_checkpoint(tmp_path, device, liquid_runs):
     """test_liquid_tiny (1 ms fluid step, 0.04 s, a checkpoint every 0.02 s) stopped by a fluid-step
     error after 4 snapshots: the message names the command that goes on, and `--resume
     --fluid-time-step` runs from slot 2 to the end at the new step. Checked: snapshot times and the
@@ -286,15 +311,9 @@ def test_resume_at_a_shorter_fluid_step_goes_on_from_the_checkpoint(tmp_path, mo
     spheres' motion since the checkpoint and between 0.5 and 0.25 ms by 4.9% (measured; the
     coupling's known step dependence, docs/COUPLING.md), bounds 15% and 'smaller than the first'.
     A resume through the option at the run's own step is the plain resume (bit for bit on the CPU)."""
-    scene = scene_file(tmp_path, "test_liquid_tiny", checkpoint_interval=0.02)
-    runs = {step: tmp_path / f"stopped_{step}.h5" for step in ("1e-3", "5e-4", "2.5e-4")}
-    reference = tmp_path / "reference.h5"
-    assert main(["simulate", str(scene), "--device", device, "--out", str(reference), "--quiet"]) == 0
-    for out in runs.values():
-        fail_after(monkeypatch, 4, fluid_time_step=5.0e-4)
-        assert main(["simulate", str(scene), "--device", device, "--out", str(out), "--quiet"]) == 1
-        monkeypatch.undo()
-    assert f"warp-tumbler simulate --resume {runs['1e-3']} --fluid-time-step 0.0005" in capsys.readouterr().err
+    scene, reference = liquid_runs.scene, liquid_runs.reference
+    assert f"warp-tumbler simulate --resume {liquid_runs.stopped} --fluid-time-step 0.0005" in liquid_runs.stopped_err
+    runs = {step: copy_of(liquid_runs.stopped, tmp_path / f"stopped_{step}.h5") for step in ("1e-3", "5e-4", "2.5e-4")}
     for step, out in runs.items():
         given = [str(scene)] if step == "5e-4" else []  # the scene file is accepted beside the new step
         assert main(["simulate", *given, "--resume", str(out), "--fluid-time-step", step, "--device", device,
@@ -331,17 +350,13 @@ def test_resume_at_a_shorter_fluid_step_goes_on_from_the_checkpoint(tmp_path, mo
     assert rebuilt_from(runs["5e-4"], device).plan.fluid_dt == pytest.approx(5.0e-4, rel=1e-6)
 
 
-def test_retimed_run_stopped_before_its_next_checkpoint_resumes_at_the_new_step(tmp_path, monkeypatch, device):
+def test_retimed_run_stopped_before_its_next_checkpoint_resumes_at_the_new_step(tmp_path, monkeypatch, device,
+                                                                                 liquid_runs):
     """A run resumed at 0.5 ms from its 1 ms checkpoint at slot 2 and interrupted again before the
     next checkpoint: its file now names the new step, its checkpoint is still the old step's. A
     plain --resume recounts the clock for the new step from `time_step_changes` and gives the run
     that went on at 0.5 ms uninterrupted: bit for bit on the CPU, the change recorded once."""
-    scene = scene_file(tmp_path, "test_liquid_tiny", checkpoint_interval=0.02)
-    direct, twice = tmp_path / "direct.h5", tmp_path / "twice.h5"
-    for out in (direct, twice):
-        fail_after(monkeypatch, 4, fluid_time_step=5.0e-4)
-        assert main(["simulate", str(scene), "--device", device, "--out", str(out), "--quiet"]) == 1
-        monkeypatch.undo()
+    direct, twice = (copy_of(liquid_runs.stopped, tmp_path / name) for name in ("direct.h5", "twice.h5"))
     assert main(["simulate", "--resume", str(direct), "--fluid-time-step", "5e-4", "--device", device, "--quiet"]) == 0
     interrupt_after(monkeypatch, 4)
     assert main(["simulate", "--resume", str(twice), "--fluid-time-step", "5e-4", "--device", device, "--quiet"]) == 130
@@ -358,7 +373,7 @@ def test_retimed_run_stopped_before_its_next_checkpoint_resumes_at_the_new_step(
                 np.testing.assert_allclose(a["snapshots"][name][:], b["snapshots"][name][:], rtol=1e-3, atol=1e-6)
 
 
-def test_adapt_time_step_goes_on_at_the_shorter_step_by_itself(tmp_path, monkeypatch, device, capsys):
+def test_adapt_time_step_goes_on_at_the_shorter_step_by_itself(tmp_path, monkeypatch, device, capsys, liquid_runs):
     """[liquid] adapt_time_step = true: a run that stops on the fluid step's limits after 4 snapshots
     (once) warns, goes on from its checkpoint at slot 2 at the suggested 0.5 ms within the same
     command, and finishes: exit 0, status complete, one resume and one change recorded, the
@@ -367,12 +382,11 @@ def test_adapt_time_step_goes_on_at_the_shorter_step_by_itself(tmp_path, monkeyp
     error that says so, its file failed but resumable."""
     from warp_tumbler.simulate_command import MAX_STEP_RETRIES
 
-    plain = scene_file(tmp_path, "test_liquid_tiny", checkpoint_interval=0.02)
     adapting = tmp_path / "adapting.toml"
-    adapting.write_text(plain.read_text().replace("[liquid]", "[liquid]\nadapt_time_step = true"))
-    manual, automatic, stubborn = tmp_path / "manual.h5", tmp_path / "automatic.h5", tmp_path / "stubborn.h5"
+    adapting.write_text(liquid_runs.scene.read_text().replace("[liquid]", "[liquid]\nadapt_time_step = true"))
+    manual = copy_of(liquid_runs.stopped, tmp_path / "manual.h5")  # the plain scene's run, stopped the same way
+    automatic, stubborn = tmp_path / "automatic.h5", tmp_path / "stubborn.h5"
     fail_after(monkeypatch, 4, fluid_time_step=5.0e-4)
-    assert main(["simulate", str(plain), "--device", device, "--out", str(manual), "--quiet"]) == 1
     assert main(["simulate", str(adapting), "--device", device, "--out", str(stubborn), "--quiet"]) == 1
     assert f"shortened {MAX_STEP_RETRIES} times in this command" in capsys.readouterr().err
     monkeypatch.undo()
