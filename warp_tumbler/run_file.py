@@ -209,8 +209,8 @@ _MISSING = ("doesn't exist", "can't locate attribute", "component not found")
 @contextlib.contextmanager
 def reading(path: str | Path):
     """Around the reads of an open run file: a missing object or attribute raises RunFileError 'not a
-    warp-tumbler run file', any other HDF5 failure (OSError, or a KeyError HDF5 raises for an object
-    header it cannot decode) RunFileError 'damaged'."""
+    warp-tumbler run file', any other HDF5 failure (OSError or RuntimeError, or a KeyError HDF5 raises
+    for an object header it cannot decode) RunFileError 'damaged'."""
     try:
         yield
     except KeyError as e:
@@ -218,7 +218,7 @@ def reading(path: str | Path):
         if not text.startswith("Unable to") or any(m in text for m in _MISSING):
             raise RunFileError(f"{path}: not a warp-tumbler run file (missing {text}; see docs/FORMAT.md)") from None
         raise damaged(path, e) from None
-    except OSError as e:
+    except (OSError, RuntimeError) as e:  # h5py raises RuntimeError where a link check meets a bad header
         raise damaged(path, e) from None
 
 

@@ -154,7 +154,7 @@ def _strings(dataset: h5py.Dataset) -> list[str]:
 
 def is_ensemble(path: str | Path) -> bool:
     """Whether the run file holds several drums (a /members group). RunFileError as RunFile raises."""
-    with RunFile(path) as run:
+    with RunFile(path) as run, run.reading():
         return MEMBERS_GROUP in run
 
 
