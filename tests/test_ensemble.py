@@ -52,10 +52,10 @@ def test_members_are_the_cartesian_product_with_their_seeds(ensemble_run):
 def test_a_member_repeats_its_drum_alone_bit_for_bit(ensemble_run, member, device):
     """Member 1 (seed 8, mu 0.3, 30 rpm) and 6 (seed 7, mu 0.5, 60 rpm) against the same scene run
     alone: every snapshot's positions, velocities and spins, and the settling, identical. (A GPU
-    sums a sphere's contacts over lanes, in an order that follows the list's layout, which the
-    other members' list rebuilds change: there it agrees to rounding only, and chaos grows that.)"""
+    sums a sphere's contacts over lanes, whose number follows the sphere count: where the ensemble
+    gets fewer lanes than the drum alone, it agrees to rounding only, and chaos grows that.)"""
     if wp.get_device(device).is_cuda:
-        pytest.skip("bit for bit on the CPU only (one lane per sphere)")
+        pytest.skip("bit for bit on the CPU (one lane per sphere); a GPU's lanes follow the sphere count")
     ensemble, sim, together = ensemble_run
     cfg = ensemble.members[member].cfg
     alone_sim = Simulation(cfg, device=device, duration=DURATION)
