@@ -265,3 +265,22 @@ def test_mpi_ranks_run_their_parts_and_rank_0_gathers(tmp_path, monkeypatch, dev
     with h5py.File(one, "r") as a, h5py.File(out, "r") as b:
         np.testing.assert_array_equal(a["snapshots/position"][()], b["snapshots/position"][()])
         np.testing.assert_array_equal(a["members/seed"][()], b["members/seed"][()])
+
+
+def test_members_of_different_sizes_and_stiffness(device):
+    """A count sweep (30 and 40 spheres) with a stiffness sweep: the members' spheres lie where
+    /members says, the DEM step is the stiffest member's, and a 30-sphere member is its drum alone
+    run at that step, bit for bit on the CPU."""
+    base = load_config("test_tiny", {"run.duration": 0.04})
+    ensemble = build_ensemble(base, sweep=[("particles.count", (30, 40)),
+                                           ("contact.stiffness_normal", (2.0e4, 4.0e4))])
+    sim = Simulation(base, device=device, ensemble=ensemble)
+    assert list(sim.model.member_start) == [0, 30, 60, 100, 140]
+    stiff = Simulation(ensemble.members[1].cfg, device=device)
+    assert sim.plan.dt == stiff.plan.dt < Simulation(ensemble.members[0].cfg, device=device).plan.dt
+    together = recorded(sim)
+    if wp.get_device(device).is_cuda:
+        return
+    alone = recorded(stiff)
+    for a, b in zip(alone, together):
+        np.testing.assert_array_equal(a["position"], b["position"][sim.member_spheres(1)])
