@@ -117,7 +117,7 @@ class Ensemble:
     status: str
     """The file's / attrs status ('complete', 'interrupted', …)."""
     drum_radius: float
-    """[m] the base scene's (a member overriding drum.diameter has its own, see read_member)."""
+    """[m] every member's: members share the drum and gravity (warp_tumbler.ensemble.VARIABLE_KEYS)."""
     drum_width: float
     """[m]"""
     gravity: np.ndarray
@@ -262,14 +262,11 @@ def _check_points(ensemble: Ensemble) -> None:
 def _member_run(ensemble: Ensemble, member: MemberInfo, time: np.ndarray, position: np.ndarray,
                 velocity: np.ndarray, radius: np.ndarray) -> RunData:
     """The member's RunData from its spheres' arrays as stored (converted to float64 as read_run does)."""
-    overrides = member.overrides
-    drum_radius = 0.5 * float(overrides["drum.diameter"]) if "drum.diameter" in overrides else ensemble.drum_radius
     status = ensemble.status if member.ok else member.status
     return RunData(path=ensemble.path, name=f"{ensemble.name} member {member.index}", medium=ensemble.medium,
-                   status=status, drum_radius=drum_radius,
-                   drum_width=float(overrides.get("drum.width", ensemble.drum_width)),
+                   status=status, drum_radius=ensemble.drum_radius, drum_width=ensemble.drum_width,
                    angular_velocity=member.angular_velocity, spin_up_time=member.spin_up_time,
-                   gravity=np.asarray(overrides.get("scene.gravity", ensemble.gravity), dtype=np.float64),
+                   gravity=np.asarray(ensemble.gravity, dtype=np.float64),
                    radius=np.asarray(radius, dtype=np.float64), time=np.asarray(time, dtype=np.float64),
                    position=np.asarray(position, dtype=np.float64), velocity=np.asarray(velocity, dtype=np.float64))
 
@@ -313,8 +310,7 @@ def member_runs(ensemble: Ensemble, indices=None, read_bytes: int = MEMBER_READ_
 
 def read_member(ensemble: Ensemble, index: int) -> RunData:
     """Member `index` as the RunData of a one-drum run: its spheres' slice of /particles and
-    /snapshots, its own Ω and spin-up time; drum size and gravity from its overrides when it
-    overrides drum.diameter, drum.width or scene.gravity, else the base scene's."""
+    /snapshots, its own Ω and spin-up time; the drum and gravity are the ensemble's."""
     return next(member_runs(ensemble, [index]))[1]
 
 
