@@ -17,6 +17,7 @@ import warp as wp
 
 from warp_tumbler.config import ConfigError, load_config
 from warp_tumbler.ensemble import build_ensemble, parse_sweep
+from warp_tumbler.plan import plan_run
 from warp_tumbler.simulation import Simulation
 
 DURATION = 0.1  # s: spin-up (0.1 s) of test_tiny, where the bed is lifted and contacts slide
@@ -193,18 +194,29 @@ def test_an_ensemble_resumes_bit_for_bit_with_its_stopped_member(tmp_path, monke
         assert f["members/failed_at"][2] == pytest.approx(0.04)
 
 
-def test_members_spread_over_devices_gather_into_the_one_process_file(tmp_path, device):
-    """simulate --devices DEV,DEV: two processes on member ranges 0:3 and 3:6, their files gathered:
+SPREAD_COMMAND = ["simulate", "test_tiny", "--quiet", "--duration", "0.04", "--members", "2",
+                  "--sweep", "contact.friction=0.3,0.5"]
+
+
+@pytest.fixture(scope="module")
+def one_process_file(tmp_path_factory, device):
+    """The 4-member ensemble of SPREAD_COMMAND written by one process."""
+    from warp_tumbler.cli import main
+
+    path = tmp_path_factory.mktemp("one") / "one.h5"
+    assert main([*SPREAD_COMMAND, "--device", device, "--out", str(path)]) == 0
+    return path
+
+
+def test_members_spread_over_devices_gather_into_the_one_process_file(tmp_path, one_process_file, device):
+    """simulate --devices DEV,DEV: two processes on member ranges 0:2 and 2:4, their files gathered:
     every snapshot array, /particles and /members equal the file one process writes (on the CPU
     bit for bit: the members are independent), and a part left out is refused by name."""
     from warp_tumbler.cli import main
     from warp_tumbler.gather import gather_runs
     from warp_tumbler.errors import UserError
 
-    command = ["simulate", "test_tiny", "--quiet", "--duration", "0.04", "--members", "3",
-               "--sweep", "contact.friction=0.3,0.5"]
-    one, spread = tmp_path / "one.h5", tmp_path / "spread.h5"
-    assert main([*command, "--device", device, "--out", str(one)]) == 0
+    command, one, spread = SPREAD_COMMAND, one_process_file, tmp_path / "spread.h5"
     assert main([*command, "--devices", f"{device},{device}", "--out", str(spread)]) == 0
     assert not list(tmp_path.glob("spread.part*"))
     with h5py.File(one, "r") as a, h5py.File(spread, "r") as b:
@@ -216,10 +228,10 @@ def test_members_spread_over_devices_gather_into_the_one_process_file(tmp_path, 
             for name in names:
                 if name != "wall_time":
                     np.testing.assert_array_equal(a[group][name][()], b[group][name][()], err_msg=f"{group}/{name}")
-        assert b["scene"].attrs["member_count"] == 6 and list(b["members"].attrs["member_range"]) == [0, 6]
+        assert b["scene"].attrs["member_count"] == 4 and list(b["members"].attrs["member_range"]) == [0, 4]
     part = tmp_path / "part.h5"
     assert main([*command, "--device", device, "--member-range", "0:3", "--out", str(part)]) == 0
-    with pytest.raises(UserError, match=r"members 3..5 are missing"):
+    with pytest.raises(UserError, match=r"members 3..3 are missing"):
         gather_runs([part], tmp_path / "gathered.h5")
 
 
@@ -243,7 +255,7 @@ class FakeComm:
         return [self.codes[r] for r in range(self.size)] if self.rank == root else None
 
 
-def test_mpi_ranks_run_their_parts_and_rank_0_gathers(tmp_path, monkeypatch, device):
+def test_mpi_ranks_run_their_parts_and_rank_0_gathers(tmp_path, one_process_file, monkeypatch, device):
     """--mpi with two ranks (run here one after the other through a stand-in for mpi4py): rank 1 runs
     members 2..3, rank 0 members 0..1 and then gathers; the file equals one process's."""
     import sys
@@ -254,15 +266,12 @@ def test_mpi_ranks_run_their_parts_and_rank_0_gathers(tmp_path, monkeypatch, dev
     codes = {}
     fake = types.SimpleNamespace(MPI=types.SimpleNamespace(COMM_WORLD=None, COMM_TYPE_SHARED=0))
     monkeypatch.setitem(sys.modules, "mpi4py", fake)
-    command = ["simulate", "test_tiny", "--quiet", "--duration", "0.04", "--members", "4", "--device", device]
     out = tmp_path / "mpi.h5"
     for rank in (1, 0):
         fake.MPI.COMM_WORLD = FakeComm(rank, 2, codes)
-        assert main([*command, "--mpi", "--out", str(out)]) == 0
+        assert main([*SPREAD_COMMAND, "--device", device, "--mpi", "--out", str(out)]) == 0
         assert out.exists() == (rank == 0)
-    one = tmp_path / "one.h5"
-    assert main([*command, "--out", str(one)]) == 0
-    with h5py.File(one, "r") as a, h5py.File(out, "r") as b:
+    with h5py.File(one_process_file, "r") as a, h5py.File(out, "r") as b:
         np.testing.assert_array_equal(a["snapshots/position"][()], b["snapshots/position"][()])
         np.testing.assert_array_equal(a["members/seed"][()], b["members/seed"][()])
 
@@ -277,7 +286,7 @@ def test_members_of_different_sizes_and_stiffness(device):
     sim = Simulation(base, device=device, ensemble=ensemble)
     assert list(sim.model.member_start) == [0, 30, 60, 100, 140]
     stiff = Simulation(ensemble.members[1].cfg, device=device)
-    assert sim.plan.dt == stiff.plan.dt < Simulation(ensemble.members[0].cfg, device=device).plan.dt
+    assert sim.plan.dt == stiff.plan.dt < plan_run(ensemble.members[0].cfg).dt
     together = recorded(sim)
     if wp.get_device(device).is_cuda:
         return
