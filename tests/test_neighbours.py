@@ -100,15 +100,17 @@ def test_contact_lanes_fall_to_one_on_the_cpu():
 
 @pytest.mark.gpu
 def test_contact_lanes_fill_small_scenes_and_fall_to_one_for_large(device):
-    """dem_substep's lanes per sphere on a GPU: 16 for the seed's 338 spheres, one at 100k, and in
-    between a power of two whose lanes x spheres stays within the budget."""
+    """dem_substep's lanes per sphere on a GPU: 16 for the seed's 338 spheres and up to the budget,
+    one beyond (blocks of 2-8 lanes, one per sphere, ran slower than one lane: docs/BENCHMARKS.md,
+    Ensembles)."""
     from warp_tumbler.stepper import CONTACT_THREADS_BUDGET, contact_lanes
 
     assert contact_lanes(338, device) == 16
     assert contact_lanes(100_000, device) == 1
+    edge = CONTACT_THREADS_BUDGET // 16
+    assert contact_lanes(edge, device) == 16 and contact_lanes(edge + 1, device) == 1
     for n in (1, 5000, 9000, 40_000):
-        lanes = contact_lanes(n, device)
-        assert lanes in (1, 2, 4, 8, 16) and (lanes == 1 or lanes * n <= CONTACT_THREADS_BUDGET)
+        assert contact_lanes(n, device) == (16 if 16 * n <= CONTACT_THREADS_BUDGET else 1)
 
 
 def landed_tiny_fill(device, lanes=1, duration=0.3):
