@@ -317,3 +317,21 @@ def test_simulate_streams_a_real_liquid_run(tmp_path, device):
     assert all((f[0]["width"], f[0]["height"]) == (nx, ny) for f in formats)
     np.testing.assert_array_equal(recording.scalars(paths.PRESSURE_ITERATIONS)[1], iterations)
     assert recording.views()[paths.MIDPLANE] == "2D"
+
+
+def test_view_replays_one_member_of_an_ensemble(run_file, tmp_path, device, capsys):
+    """`view ENSEMBLE.h5 --member 0`: member 0 of a two-member test_tiny ensemble is the fixture's run
+    (seed 7, bit for bit on the CPU), so its replay logs the fixture's spheres, centres and radii;
+    without --member the ensemble is refused, naming its size."""
+    if device != "cpu":
+        pytest.skip("member 0 is the drum alone bit for bit on the CPU")
+    ensemble, rrd = tmp_path / "ensemble.h5", tmp_path / "member.rrd"
+    assert main(["simulate", "test_tiny", "--device", device, "--out", str(ensemble), "--duration", "0.08",
+                 "--members", "2", "--quiet"]) == 0
+    assert main(["view", str(ensemble), "--member", "0", "--rerun", "save", str(rrd)]) == 0
+    recording = Recording(rrd)
+    assert recording.entities == DRY_ENTITIES
+    check_spheres(recording, run_file, list(range(5)))
+    capsys.readouterr()
+    assert main(["view", str(ensemble), "--rerun", "save", str(tmp_path / "all.rrd")]) == 2
+    assert "an ensemble of 2 drums; name one with --member K" in capsys.readouterr().err

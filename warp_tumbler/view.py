@@ -28,6 +28,8 @@ def add_cli(sub):
     p.add_argument("--xdmf", action="store_true",
                    help="only (re)write the XDMF file beside the run file, for ParaView; needs no viewer")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --rerun save file")
+    p.add_argument("--member", type=int, default=None, metavar="K",
+                   help="an ensemble file: replay its member K (0 the first), as the run of that drum alone")
     p.set_defaults(func=run_view)
 
 
@@ -54,15 +56,63 @@ def run_view(args: argparse.Namespace) -> int:
 
     with RunFile(args.run) as run:  # RunFileError: missing, not a run file, damaged
         scene, count = read_scene(run)
+        pick = member_view(run, args.member)
+        if pick is not None:
+            scene, pick = pick(scene)
         logger = RunLogger.open(target, scene, log_every=every)
         try:
             for k in range(0, count, every):
-                logger.log_snapshot(run.snapshot(k, SNAPSHOT_KEYS))
+                snapshot = run.snapshot(k, SNAPSHOT_KEYS)
+                logger.log_snapshot(snapshot if pick is None else pick(snapshot))
         finally:
             logger.close()
     print(f"warp-tumbler view: {logger.logged_count} of {count} snapshots of {args.run} -> {target.describe()}",
           file=sys.stderr)
     return 0
+
+
+def member_view(run, member: int | None):
+    """For an ensemble file and --member K: a function of the LoggedScene giving (member K's
+    LoggedScene, a function of a snapshot giving member K's); None for a one-drum file. UserError
+    without --member on an ensemble (its drums would be drawn on top of one another), or with a
+    member that is not there."""
+    import dataclasses
+
+    from warp_tumbler.errors import UserError
+
+    with run.reading():
+        members = run.file["members"] if "members" in run.file else None
+        if members is None:
+            if member is not None:
+                raise UserError(f"--member {member}: {run.path} holds one drum, not an ensemble")
+            return None
+        count = int(members.attrs["count"])
+        if member is None or not 0 <= member < count:
+            raise UserError(f"{run.path}: an ensemble of {count} drums; name one with --member K, 0 <= K < {count}"
+                            + ("" if member is None else f" (got {member})"))
+        start = members["sphere_start"][()]
+        spheres = slice(int(start[member]), int(start[member + 1]))
+        angular_velocity = float(members["angular_velocity"][member])
+
+    def scene_of(scene):
+        one = dataclasses.replace(scene, name=f"{scene.name} member {member}",
+                                  particle_radius=scene.particle_radius[spheres],
+                                  particle_mass=scene.particle_mass[spheres],
+                                  particle_inertia=scene.particle_inertia[spheres], angular_velocity=angular_velocity)
+
+        def snapshot_of(snapshot):
+            out = dict(snapshot)
+            for key in ("position", "velocity", "angular_velocity"):
+                if key in out:
+                    out[key] = out[key][spheres]
+            for key in ("drum_angle", "contact_count", "max_overlap"):
+                if key in out:
+                    out[key] = out[key][member]
+            return out
+
+        return one, snapshot_of
+
+    return scene_of
 
 
 def read_scene(run):
