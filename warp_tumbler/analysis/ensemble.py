@@ -21,7 +21,7 @@ import numpy as np
 
 from warp_tumbler.analysis.avalanches import SampleStatistics
 from warp_tumbler.analysis.core import AnalysisSettings, RunAnalysis, Summary
-from warp_tumbler.analysis.run_data import (MEMBERS_GROUP, RunData, analyze_run, fresh_analysis_group, run_medium,
+from warp_tumbler.analysis.run_data import (MEMBERS_GROUP, RunData, RunScene, analyze_run, fresh_analysis_group, run_medium,
                                             write_run_analysis)
 from warp_tumbler.analysis.statistics import CONFIDENCE, MeanInterval
 from warp_tumbler.run_file import RunFile, RunFileError
@@ -107,21 +107,10 @@ class MemberInfo:
 
 
 @dataclass(frozen=True, kw_only=True)
-class Ensemble:
-    """An ensemble run file's shared numbers and its members, without the snapshot arrays."""
+class Ensemble(RunScene):
+    """An ensemble run file's shared numbers (its base scene's name) and its members, without the
+    snapshot arrays."""
 
-    path: Path
-    name: str
-    """Base scene name."""
-    medium: str
-    status: str
-    """The file's / attrs status ('complete', 'interrupted', …)."""
-    drum_radius: float
-    """[m] every member's: members share the drum and gravity (warp_tumbler.ensemble.VARIABLE_KEYS)."""
-    drum_width: float
-    """[m]"""
-    gravity: np.ndarray
-    """(3,) [m/s²]"""
     varied: tuple
     """Dotted scene keys that differ between members (fill.seed among them)."""
     members: tuple

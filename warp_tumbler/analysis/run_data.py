@@ -28,8 +28,8 @@ MEMBERS_GROUP = "members"  # present in an ensemble run file only (docs/FORMAT.m
 
 
 @dataclass(frozen=True, kw_only=True)
-class RunData:
-    """The parts of a run file the analysis reads."""
+class RunScene:
+    """What a run file says of its scene and state, for one drum or an ensemble's shared drum."""
 
     path: Path
     name: str
@@ -39,15 +39,21 @@ class RunData:
     status: str
     """/ attrs status: 'complete', 'interrupted', 'failed: …', 'running' or 'unknown'."""
     drum_radius: float
-    """[m]"""
+    """[m] (an ensemble's members share the drum and gravity: warp_tumbler.ensemble.VARIABLE_KEYS)"""
     drum_width: float
     """[m]"""
+    gravity: np.ndarray
+    """(3,) [m/s²]"""
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunData(RunScene):
+    """The parts of a run file the analysis reads."""
+
     angular_velocity: float
     """[rad/s], + counter-clockwise about +z."""
     spin_up_time: float
     """[s]: the drum reaches its speed at t = spin_up_time (0 in files that lack it)."""
-    gravity: np.ndarray
-    """(3,) [m/s²]"""
     radius: np.ndarray
     """(N,) [m]"""
     time: np.ndarray
