@@ -139,6 +139,7 @@ def test_every_member_stopped_stops_the_run(device):
     ([("contact.friction", (0.3, -1.0))], r"the point contact.friction = -1.0: \[contact\] friction = -1.0: must be"),
     ([("fill.seed", (1, 2))], r"members set the seeds"),
     ([("contact.friction", (0.3, 0.3))], r"repeats a value"),
+    ([("contact.friction", tuple(0.01 * k for k in range(40000)))], r"80000 drums, more than 65536"),
 ])
 def test_what_a_member_cannot_take_is_refused_naming_it(sweep, message):
     with pytest.raises(ConfigError, match=message):

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import math
 from dataclasses import dataclass
 
 from warp_tumbler.config import Config, ConfigError, config_from_dict, config_to_dict
@@ -25,6 +26,9 @@ from warp_tumbler.config import Config, ConfigError, config_from_dict, config_to
 VARIABLE_KEYS = ("fill.seed", "drum.rotation_rpm", "drum.spin_up_time", "particles.count")
 VARIABLE_SECTIONS = ("contact",)
 INTEGER_KEYS = ("fill.seed", "particles.count")
+# drums in one run: each holds its own copy of the cell grid (~1200 cells of the seed drum, 8 slots
+# each), so 65536 seed drums take ~2.5 GB of cells besides 22M spheres' state
+MAX_MEMBERS = 65536
 
 
 def may_vary(key: str) -> bool:
@@ -170,6 +174,10 @@ def build_ensemble(base: Config, *, members: int | None = None, sweep=None) -> E
         if len(set(values)) != len(values):
             raise ConfigError(f"[ensemble] sweep: \"{key}\" = {list(values)!r} repeats a value")
     keys = list(swept)
+    total = members * math.prod(len(v) for v in swept.values())
+    if total > MAX_MEMBERS:
+        raise ConfigError(f"[ensemble] members = {members} at {total // members} points: {total} drums, more than "
+                          f"{MAX_MEMBERS} (one run holds at most that many; split the sweep over runs)")
     base_data = config_to_dict(base)
     built = []
     for point, values in enumerate(itertools.product(*(swept[key] for key in keys))):
