@@ -219,7 +219,7 @@ def test_members_spread_over_devices_gather_into_the_one_process_file(tmp_path, 
 
     command, one, spread = SPREAD_COMMAND, one_process_file, tmp_path / "spread.h5"
     assert main([*command, "--devices", f"{device},{device}", "--out", str(spread)]) == 0
-    assert not list(tmp_path.glob("spread.part*"))
+    assert not list(tmp_path.glob("spread.part*")) and spread.with_suffix(".xdmf").exists()
     with h5py.File(one, "r") as a, h5py.File(spread, "r") as b:
         assert b.attrs["status"] == "complete" and len(json.loads(b.attrs["gathered_from"])) == 2
         for group in ("snapshots", "particles", "members"):

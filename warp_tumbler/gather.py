@@ -5,7 +5,8 @@ The parts must be of one ensemble (the same resolved scene, so the same plan and
 and together hold every member once. Snapshot rows are copied a block at a time, the parts' spheres
 side by side in member order; /members is joined member by member; the root, /scene and /fill
 are the ensemble's (the root's device, host and wall time say each part's). Checkpoints are not
-copied: a gathered file is finished, its parts are what --resume continues.
+copied: a gathered file is finished, its parts are what --resume continues. The XDMF file is
+written beside it.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 
 from warp_tumbler.errors import UserError
 from warp_tumbler.run_file import RunFileError, open_run
+from warp_tumbler.xdmf import write_xdmf
 
 # snapshots per block copied at once (a block of a 1024-member file is ~80 MB per part)
 ROWS_PER_BLOCK = 64
@@ -97,6 +99,7 @@ def gather_runs(parts: list[Path], out: Path, *, overwrite: bool = False) -> Pat
     finally:
         for f in files:
             f.close()
+    write_xdmf(out)  # for ParaView, as simulate writes one beside every run file
     return out
 
 

@@ -197,7 +197,6 @@ def run_on_devices(args: argparse.Namespace, cfg) -> int:
 
     from warp_tumbler.ensemble import build_ensemble, split_members
     from warp_tumbler.errors import UserError
-    from warp_tumbler.gather import gather_runs
     from warp_tumbler.output import default_output_path
 
     devices = [d.strip() for d in args.devices.split(",") if d.strip()]
@@ -228,22 +227,30 @@ def run_on_devices(args: argparse.Namespace, cfg) -> int:
         running.append(subprocess.Popen([*command, "--device", device, "--member-range", f"{first}:{stop}",
                                          "--out", str(part)]))
     codes = [p.wait() for p in running]
+    return gather_parts(parts, codes, out, overwrite=args.overwrite, members=ensemble.count, source="devices")
+
+
+def part_paths(out: Path, count: int) -> list[Path]:
+    return [out.with_name(f"{out.stem}.part{k}{out.suffix}") for k in range(count)]
+
+
+def gather_parts(parts: list[Path], codes: list[int], out: Path, *, overwrite: bool, members: int, source: str) -> int:
+    """The parts' files (exit codes `codes`) gathered into `out` (with its XDMF), the parts then
+    removed; a part that failed leaves every part's file, named, and exit 1."""
+    from warp_tumbler.gather import gather_runs
+
     if any(codes):
         failed = ", ".join(f"{part} (exit {code})" for part, code in zip(parts, codes) if code)
         print(f"warp-tumbler simulate: error: a part did not finish: {failed}; every part's file is kept "
               f"(resume a part with --resume PART, then `warp-tumbler gather {' '.join(map(str, parts))} "
               f"--out {out}`)", file=sys.stderr)
         return 1
-    gather_runs(parts, out, overwrite=args.overwrite)
+    gather_runs(parts, out, overwrite=overwrite)
     for part in parts:
         part.unlink()
         part.with_suffix(".xdmf").unlink(missing_ok=True)
-    print(f"warp-tumbler: {ensemble.count} members from {len(parts)} devices gathered into {out}", file=sys.stderr)
+    print(f"warp-tumbler: {members} members from {len(parts)} {source} gathered into {out}", file=sys.stderr)
     return 0
-
-
-def part_paths(out: Path, count: int) -> list[Path]:
-    return [out.with_name(f"{out.stem}.part{k}{out.suffix}") for k in range(count)]
 
 
 def run_mpi_rank(args: argparse.Namespace, cfg) -> int:
@@ -253,7 +260,6 @@ def run_mpi_rank(args: argparse.Namespace, cfg) -> int:
     only a barrier and the gather, through the file system."""
     from warp_tumbler.ensemble import build_ensemble, split_members
     from warp_tumbler.errors import UserError
-    from warp_tumbler.gather import gather_runs
 
     try:
         from mpi4py import MPI
@@ -283,17 +289,7 @@ def run_mpi_rank(args: argparse.Namespace, cfg) -> int:
     codes = comm.gather(code, root=0)
     if rank != 0:
         return code
-    if any(codes):
-        failed = ", ".join(f"{part} (exit {c})" for part, c in zip(parts, codes) if c)
-        print(f"warp-tumbler simulate: error: a rank did not finish: {failed}; every part's file is kept",
-              file=sys.stderr)
-        return 1
-    gather_runs(parts, args.out, overwrite=args.overwrite)
-    for part in parts:
-        part.unlink()
-        part.with_suffix(".xdmf").unlink(missing_ok=True)
-    print(f"warp-tumbler: {ensemble.count} members from {len(parts)} ranks gathered into {args.out}", file=sys.stderr)
-    return 0
+    return gather_parts(parts, codes, args.out, overwrite=args.overwrite, members=ensemble.count, source="ranks")
 
 
 def with_ensemble(cfg, *, members: int | None, sweeps: list[str]):
