@@ -18,9 +18,9 @@ consecutive addresses (coalesced on the GPU):
 
 Members: the arrays may hold M independent drums (an ensemble), one after another; member (N,)
 int32 names each sphere's drum. Each member has its own contact laws (particle_law, wall_law:
-(M,) arrays), drive (drum_drive (M, 2)), status flags (status_flags (M, STATUS_FLAG_COUNT)) and
-running switch (member_active (M,): 0 holds the member still). All members share the drum's
-geometry and the clock. The cell grid is keyed by member, so contacts never cross drums; one
+(M,) arrays), drive (drum_drive (M, 2)), status flags (status_flags (M, STATUS_FLAG_COUNT)),
+running switch (member_active (M,): 0 holds the member still) and list-rebuild flag (member_rebuild
+(M,)). All members share the drum's geometry and the clock. The cell grid is keyed by member, so contacts never cross drums; one
 drum is M = 1.
 
 Positions are float64 (vec3d), everything else float32: a sphere creeping at 1e-4 m/s moves

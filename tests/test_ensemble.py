@@ -294,3 +294,16 @@ def test_members_of_different_sizes_and_stiffness(device):
     alone = recorded(stiff)
     for a, b in zip(alone, together):
         np.testing.assert_array_equal(a["position"], b["position"][sim.member_spheres(1)])
+
+
+def test_an_ensemble_is_not_streamed_to_rerun(tmp_path, capsys, device):
+    """--rerun with an ensemble is refused before anything runs, also when the members would be
+    spread over devices (whose processes do not stream)."""
+    pytest.importorskip("rerun")
+    from warp_tumbler.cli import main
+
+    for extra in ([], ["--devices", f"{device},{device}"]):
+        out = tmp_path / f"never{len(extra)}.h5"
+        assert main(["simulate", "test_tiny", "--members", "2", "--device", device, "--out", str(out), *extra,
+                     "--rerun", "save", str(tmp_path / "never.rrd")]) == 2
+        assert "--rerun: not with an ensemble" in capsys.readouterr().err and not out.exists()

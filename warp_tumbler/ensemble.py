@@ -195,11 +195,3 @@ def build_ensemble(base: Config, *, members: int | None = None, sweep=None) -> E
     return Ensemble(base=base, members=tuple(built), sweep=tuple((k, tuple(swept[k])) for k in keys),
                     members_per_point=members)
 
-
-def ensemble_from_record(base: Config, overrides: list[dict], members_per_point: int, sweep) -> Ensemble:
-    """The ensemble a run file recorded (/members: each member's overrides), rebuilt on its base scene."""
-    ensemble = build_ensemble(dataclasses.replace(base, ensemble=None), members=members_per_point,
-                              sweep=[(k, tuple(v)) for k, v in sweep])
-    if ensemble is None or [m.overrides for m in ensemble.members] != overrides:
-        raise ConfigError("the run file's /members do not match its scene's [ensemble]")
-    return ensemble

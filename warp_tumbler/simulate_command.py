@@ -155,13 +155,13 @@ def start_run(args: argparse.Namespace, rerun_target, log_every) -> int:
     if args.fluid_time_step is not None:
         cfg = with_fluid_time_step(cfg, args.fluid_time_step)
     cfg = with_ensemble(cfg, members=args.members, sweeps=args.sweep)
+    if rerun_target is not None and cfg.ensemble is not None:
+        raise UserError("--rerun: not with an ensemble (its drums would be drawn on top of one another); replay "
+                        "one drum afterwards with `warp-tumbler view RUN.h5 --member K`")
     if args.devices is not None:
         return run_on_devices(args, cfg)
     if args.mpi and args.member_range is None:
         return run_mpi_rank(args, cfg)
-    if rerun_target is not None and cfg.ensemble is not None:
-        raise UserError("--rerun: not with an ensemble (its drums would be drawn on top of one another); run a "
-                        "member alone (the scene with its seed and parameters) to watch it")
     device = pick_device(args.device)
     apply_determinism(args.deterministic)
 

@@ -229,9 +229,6 @@ class Simulation:
         held[list(self.member_stops)] = True
         self.state.member_active.assign((~held).astype(np.int32))
 
-    def rms_speed(self) -> float:
-        return _rms(self.state.velocity.numpy())
-
     def member_rms_speeds(self) -> np.ndarray:
         """Each member's rms sphere speed [m/s] (host copy)."""
         v = self.state.velocity.numpy()
@@ -311,7 +308,7 @@ class Simulation:
 
     def _stop_member(self, member: int, why: str, time: float):
         self.member_stops[member] = (why, time)
-        self._hold_members(np.zeros(self.member_count, dtype=bool))
+        self.state.member_active[member:member + 1].fill_(0)  # in stream order: held from the next launch on
         for listener in self.member_stop_listeners:
             listener(member, why, time)
 
