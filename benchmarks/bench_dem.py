@@ -28,13 +28,17 @@ from warp_tumbler.config import config_from_dict, config_to_dict, load_config
 from warp_tumbler.simulation import Simulation
 
 
-def apply_lanes(sim, lanes: int):
+def apply_lanes(sim, lanes: int, group: int = 0):
     """Force the substep kernel's lanes per sphere (warp_tumbler.stepper.contact_lanes; 1 = one
-    thread per sphere) for a comparison on one card; 0 keeps the automatic choice."""
-    if not lanes:
+    thread per sphere) and spheres per block (group) for a comparison on one card; 0 keeps the
+    automatic choice."""
+    if not lanes and not group:
         return
     for stepper in {id(s): s for s in (sim.stepper, getattr(sim, "settle_stepper", None)) if s is not None}.values():
-        stepper.contact_lanes = lanes
+        if lanes:
+            stepper.contact_lanes = lanes
+        if group:
+            stepper.contact_group = group
         stepper.graph = None
 
 
@@ -178,10 +182,23 @@ def bench_large(args):
 SPHERE_BYTES, PARTNER_BYTES = 100 + 48 + 72, 28
 
 
+def parse_layouts(text: str):
+    """'auto,1x1,4x32' -> [None, (1, 1), (4, 32)]: lanes x spheres per block of the substep kernel."""
+    layouts = []
+    for item in text.split(","):
+        if item == "auto":
+            layouts.append(None)
+        else:
+            lanes, group = item.split("x")
+            layouts.append((int(lanes), int(group)))
+    return layouts
+
+
 def bench_ensemble(args):
     """M drums of a scene in one set of launches (fill seeds 1..M): settled, `warm` s of rotation,
-    then `measure` s timed. Accuracy: member 0 against the same drum run alone (M = 1, first in the
-    list), the largest centre offset / d after the same time (on the CPU 0: bit for bit), and the
+    then `measure` s timed for each layout of --layouts in turn (the bed flows on between them).
+    Accuracy: member 0 against the same drum run alone (M = 1, first in the list), the largest
+    centre offset / d after the same time (first layout only; on the CPU 0: bit for bit), and the
     deepest overlap / d. Floor: SPHERE_BYTES + PARTNER_BYTES per listed partner, per sphere and
     substep, over --bandwidth."""
     from warp_tumbler.ensemble import build_ensemble
@@ -198,30 +215,36 @@ def bench_ensemble(args):
         warm_blocks = max(1, round(args.warm / block_time))
         sim.stepper.advance(warm_blocks)
         sim.stepper.take_max_overlap()
-        blocks = max(1, round(args.measure / block_time))
-        wall = timed_advance(sim.stepper, blocks, args.device)
-        substeps = blocks * sim.plan.substeps_per_block
-        sim.check_flags(during="benchmark")
-        first = sim.state.position.numpy()[sim.member_spheres(0)]
-        if members == 1:
-            alone = first
-        n = sim.model.particle_count
-        listed = float(sim.state.neighbour_count.numpy().mean())
-        floor_s = substeps * n * (SPHERE_BYTES + PARTNER_BYTES * listed) / args.bandwidth
-        simulated = substeps * sim.plan.dt
-        emit({
-            "bench": "ensemble", "scene": args.scene, "device": device_label(args.device), "members": members,
-            "spheres": n, "dt": sim.plan.dt, "substeps_per_launch": sim.plan.substeps_per_block,
-            "settle_sim_s": fill.settle_time, "settle_wall_s": settle_wall, "warm_sim_s": warm_blocks * block_time,
-            "measured_sim_s": simulated, "wall_s": wall, "us_per_substep": 1e6 * wall / substeps,
-            "drum_sim_s_per_wall_s": members * simulated / wall, "particle_substeps_per_s": substeps * n / wall,
-            "floor_us_per_substep": 1e6 * floor_s / substeps, "floor_drum_sim_s_per_wall_s": members * simulated / floor_s,
-            "bandwidth_B_per_s": args.bandwidth, "mean_listed_neighbours": listed, "lanes": sim.stepper.contact_lanes,
-            "member0_offset_from_alone_over_d": (float(np.abs(first - alone).max() / cfg.particles.diameter)
-                                                 if alone is not None else None),
-            "max_overlap_over_d": sim.stepper.take_max_overlap() / cfg.particles.diameter,
-            "stopped_members": len(sim.member_stops),
-        }, args.out)
+        for index, layout in enumerate(parse_layouts(args.layouts)):
+            if layout is not None:
+                apply_lanes(sim, *layout)
+                sim.stepper.advance(1)  # compile and capture outside the timing
+            blocks = max(1, round(args.measure / block_time))
+            wall = timed_advance(sim.stepper, blocks, args.device)
+            substeps = blocks * sim.plan.substeps_per_block
+            sim.check_flags(during="benchmark")
+            first = sim.state.position.numpy()[sim.member_spheres(0)]
+            if members == 1 and index == 0:
+                alone = first
+            n = sim.model.particle_count
+            listed = float(sim.state.neighbour_count.numpy().mean())
+            floor_s = substeps * n * (SPHERE_BYTES + PARTNER_BYTES * listed) / args.bandwidth
+            simulated = substeps * sim.plan.dt
+            emit({
+                "bench": "ensemble", "scene": args.scene, "device": device_label(args.device), "members": members,
+                "spheres": n, "dt": sim.plan.dt, "substeps_per_launch": sim.plan.substeps_per_block,
+                "settle_sim_s": fill.settle_time, "settle_wall_s": settle_wall, "warm_sim_s": warm_blocks * block_time,
+                "measured_sim_s": simulated, "wall_s": wall, "us_per_substep": 1e6 * wall / substeps,
+                "drum_sim_s_per_wall_s": members * simulated / wall, "particle_substeps_per_s": substeps * n / wall,
+                "floor_us_per_substep": 1e6 * floor_s / substeps,
+                "floor_drum_sim_s_per_wall_s": members * simulated / floor_s,
+                "bandwidth_B_per_s": args.bandwidth, "mean_listed_neighbours": listed,
+                "lanes": sim.stepper.contact_lanes, "spheres_per_block": sim.stepper.contact_group,
+                "member0_offset_from_alone_over_d": (float(np.abs(first - alone).max() / cfg.particles.diameter)
+                                                     if alone is not None and index == 0 else None),
+                "max_overlap_over_d": sim.stepper.take_max_overlap() / cfg.particles.diameter,
+                "stopped_members": len(sim.member_stops),
+            }, args.out)
 
 
 def main(argv=None):
@@ -246,6 +269,8 @@ def main(argv=None):
     e.add_argument("--warm", type=float, default=1.0, help="simulated s of rotation before timing")
     e.add_argument("--measure", type=float, default=0.5, help="simulated s timed")
     e.add_argument("--substeps-per-launch", type=int, default=100)
+    e.add_argument("--layouts", default="auto",
+                   help="substep layouts timed in turn: auto, or LANESxSPHERES_PER_BLOCK, comma-separated")
     e.add_argument("--bandwidth", type=float, default=3.35e12, help="DRAM bandwidth for the floor [B/s] (H100 SXM)")
     for q in (d, g, a, e):
         q.add_argument("--device", default="cuda:0" if wp.is_cuda_available() else "cpu")
@@ -260,8 +285,8 @@ def main(argv=None):
     if args.fast_math:
         from warp_tumbler.kernels import dem
 
-        for kernel in (dem.dem_substep, dem.dem_substep_lanes):  # each its own ("unique") module
-            kernel.module.options["fast_math"] = True
+        for layout in ((1, 1), (16, 1)):  # each its own ("unique") module
+            dem.dem_substep_kernel(*layout).module.options["fast_math"] = True
     {"drum": bench_drum, "large": bench_large, "anatomy": bench_anatomy, "ensemble": bench_ensemble}[args.what](args)
 
 

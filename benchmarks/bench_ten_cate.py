@@ -1,5 +1,5 @@
 """A sphere settling in a closed container (ten Cate et al. 2002) across fluid steps and grids: how
-the coupling's peak settling speed moves with nu dt / h^2 and with d/h, beside the measured peak.
+the coupling's peak settling speed moves with nu dt / h^2 and with d/h, beside ten Cate's unbounded terminal speed u_inf (warp_tumbler.settling.TenCateCase).
 Prints what ran and one 'RESULT {...}' line per run.
 
     python benchmarks/bench_ten_cate.py --case E4 --cells-per-diameter 10 --viscous-number 0.1 0.05 0.02 0.01

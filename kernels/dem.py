@@ -247,10 +247,16 @@ def wall_contact(
 # kernels
 
 
-def make_dem_substep(block_reduce: bool):
-    """The substep kernel, in one of two launch layouts from one source (wp.static picks at
-    compile time): block_reduce=True for wp.launch_tiled with a block of lanes per sphere,
-    False for a plain launch with one thread per sphere (see warp_tumbler.stepper.contact_lanes)."""
+def make_dem_substep(lanes: int = 1, spheres_per_block: int = 1):
+    """The substep kernel in one launch layout, all from one source (wp.static picks at compile
+    time; warp_tumbler.stepper.contact_layout chooses):
+    - lanes = spheres_per_block = 1: a plain launch, one thread per sphere;
+    - otherwise wp.launch_tiled over ceil(N / spheres_per_block) blocks of lanes x spheres_per_block
+      threads: `lanes` threads share each sphere's contacts and its group of the block sums them.
+      Groups of several spheres keep blocks large when lanes are few (one tiny block per sphere runs
+      out of the SMs' block slots first). Grouped blocks need a GPU (a CPU block is one thread)."""
+    tiled = lanes > 1 or spheres_per_block > 1
+    grouped = spheres_per_block > 1
 
     @wp.kernel(enable_backward=False, module="unique")
     def dem_substep(
@@ -287,15 +293,21 @@ def make_dem_substep(block_reduce: bool):
         member_rebuild: wp.array(dtype=wp.int32),
         status_flags: wp.array2d(dtype=wp.int32),
     ):
-        # block_reduce: one block of lanes per sphere (launch_tiled): lane l takes contact items l,
-        # l + B, ... (the listed partners, then the three walls), so the loads of different partners
-        # overlap instead of queueing in one thread; the block sums what its lanes found. Otherwise one
-        # thread per sphere walks all items (a plain launch: many spheres fill the card anyway).
-        if wp.static(block_reduce):
-            i, lane = wp.tid()
+        # tiled: lane l of a sphere's group takes contact items l, l + lanes, ... (the listed partners,
+        # then the three walls), so the loads of different partners overlap instead of queueing in one
+        # thread; the group sums what its lanes found. Otherwise one thread per sphere walks all items.
+        if wp.static(tiled):
+            block, thread = wp.tid()
+            i = block * wp.static(spheres_per_block) + thread // wp.static(lanes)
+            lane = thread % wp.static(lanes)
         else:
             i = wp.tid()
             lane = 0
+        in_range = True
+        if wp.static(grouped):
+            if i >= positions.shape[0]:  # a padding group of the last block: reads a real sphere, writes nothing
+                in_range = False
+                i = positions.shape[0] - 1
         x = positions[i]
         v = velocities[i]
         w = angular_velocities[i]
@@ -311,8 +323,8 @@ def make_dem_substep(block_reduce: bool):
         time = wp.float32(wp.float64(step_counter[0] + wp.int64(substep_in_block)) * wp.float64(dt))
         omega_drum = drum_angular_velocity(drum_drive, g, time)
         count = neighbour_count[i]
-        if not active:
-            count = -WALL_SLOTS  # a held member: no contact work, its springs kept as they are
+        if not active or not in_range:
+            count = -WALL_SLOTS  # a held member (or padding): no contact work, its springs kept as they are
         item = lane
         while item < count + WALL_SLOTS:
             if item < count:
@@ -358,18 +370,27 @@ def make_dem_substep(block_reduce: bool):
                     wall_spring[wall, i] = wp.vec3(0.0)
                     wall_velocity = drum_wall_velocity(omega_drum, point)
                     force += wall_lubrication_force(wall_law, overlap, normal, v - wall_velocity, r)
-            if wp.static(block_reduce):
-                item += wp.block_dim()
+            if wp.static(grouped):
+                item += wp.static(lanes)
+            elif wp.static(tiled):
+                item += wp.block_dim()  # lanes on a GPU; 1 on the CPU, whose block is one thread
             else:
                 item += 1
-        if wp.static(block_reduce):
-            # every lane reaches the block reductions (no early return above)
+        # every lane reaches the block reductions (no early return above)
+        if wp.static(tiled and not grouped):
             force = wp.tile_sum(wp.tile(force, preserve_type=True))[0]
             torque = wp.tile_sum(wp.tile(torque, preserve_type=True))[0]
             largest_overlap = wp.tile_max(wp.tile(largest_overlap))[0]
+        if wp.static(grouped):
+            group = thread // wp.static(lanes)
+            shape = (wp.static(spheres_per_block), wp.static(lanes))
+            force = wp.tile_extract(wp.tile_sum(wp.tile_reshape(wp.tile(force, preserve_type=True), shape=shape), axis=1), group)
+            torque = wp.tile_extract(wp.tile_sum(wp.tile_reshape(wp.tile(torque, preserve_type=True), shape=shape), axis=1), group)
+            largest_overlap = wp.tile_extract(
+                wp.tile_reduce(wp.max, wp.tile_reshape(wp.tile(largest_overlap), shape=shape), axis=1), group)
         largest_overlap = wp.max(max_overlap[i], largest_overlap)
 
-        if lane == 0:
+        if lane == 0 and in_range:
             # semi-implicit Euler: symplectic, second order in positions for a smooth force
             v_new = v + dt * (force * inv_m + gravity)
             x_new = x + wp.vec3d(dt * v_new)
@@ -396,8 +417,18 @@ def make_dem_substep(block_reduce: bool):
     return dem_substep
 
 
-dem_substep = make_dem_substep(block_reduce=False)  # one thread per sphere: the CPU, large drums
-dem_substep_lanes = make_dem_substep(block_reduce=True)  # a block of lanes per sphere: small drums on a GPU
+_substep_kernels = {}
+
+
+def dem_substep_kernel(lanes: int = 1, spheres_per_block: int = 1):
+    """The substep kernel for one launch layout (made on first use, each its own module)."""
+    key = (lanes, spheres_per_block)
+    if key not in _substep_kernels:
+        _substep_kernels[key] = make_dem_substep(lanes, spheres_per_block)
+    return _substep_kernels[key]
+
+
+dem_substep = dem_substep_kernel()  # one thread per sphere: the CPU, large drums
 
 
 @wp.struct

@@ -8,7 +8,8 @@ import pytest
 
 from test_liquid import liquid_scene
 from warp_tumbler.config import ConfigError
-from warp_tumbler.settling import RELEASE_HEIGHT, TEN_CATE_CASES, settle_in_container, settling_container_scene
+from warp_tumbler.settling import (RELEASE_HEIGHT, TEN_CATE_CASES, abraham_terminal_speed, settle_in_container,
+                                   settling_container_scene)
 from warp_tumbler.simulation import Simulation
 
 
@@ -23,6 +24,22 @@ def test_defaults_are_breugems_and_the_seed_stays_selectable():
         liquid_scene(body_retraction=0.5)
     with pytest.raises(ConfigError, match="coupling"):
         liquid_scene(coupling="hybrid")
+
+
+def test_ten_cates_reference_speeds_are_the_unbounded_terminal_speeds():
+    """ten Cate's tabulated speeds (TEN_CATE_CASES) are u_inf, the terminal speed in an unbounded
+    liquid from Abraham's drag law, not peaks measured in their box: the law gives each to within
+    half a unit of the table's last digit (0.5 mm/s; it gives 38.3, 59.9, 90.6, 128.4 mm/s). A
+    confined peak would sit below it by the box's wall effect, so a simulated peak is compared to
+    u_inf as a ratio (settle_in_container's peak_over_terminal), not as an error."""
+    for case in TEN_CATE_CASES.values():
+        assert abs(abraham_terminal_speed(case) - case.terminal_speed) <= 5.0e-4, case.name
+    # and the bisection is the drag law's root: drag = buoyant weight at the returned speed
+    e4 = TEN_CATE_CASES["E4"]
+    speed = abraham_terminal_speed(e4)
+    reynolds = e4.fluid_density * speed * 0.015 / e4.viscosity
+    drag = 0.5 * e4.fluid_density * speed**2 * np.pi / 4 * 0.015**2 * 24 / 9.06**2 * (1 + 9.06 / reynolds**0.5) ** 2
+    assert drag == pytest.approx((1120.0 - e4.fluid_density) * 9.81 * np.pi / 6 * 0.015**3, rel=1e-9)
 
 
 def test_spheres_take_back_what_their_markers_gave_and_the_inside_liquid_returns(device):
@@ -82,7 +99,7 @@ def test_settling_speed_converges_as_the_fluid_step_shrinks(device):
     for r, number in zip(runs, numbers):
         assert r["viscous_number"] == pytest.approx(number, rel=1e-3)
     speeds = [speed_at(r, 0.18) for r in runs]
-    assert speeds[-1] > 0.3 * case.peak_speed  # it is settling, well past the start
+    assert speeds[-1] > 0.3 * case.terminal_speed  # it is settling, well past the start
     first, second = speeds[0] - speeds[1], speeds[1] - speeds[2]
     assert first > 0.0 and second > 0.0
     assert second < 0.8 * first
@@ -107,7 +124,7 @@ def test_rk3_settling_speed_barely_moves_with_a_four_times_larger_step(device):
                                                      liquid={**rk3, "container": container})
             for number, container in ((0.16, "drum"), (0.04, "drum"), (0.16, "box"))}
     speeds = {key: speed_at(r, 0.18) for key, r in runs.items()}
-    assert speeds[0.04, "drum"] > 0.3 * case.peak_speed
+    assert speeds[0.04, "drum"] > 0.3 * case.terminal_speed
     assert abs(speeds[0.16, "drum"] / speeds[0.04, "drum"] - 1.0) < 0.03, speeds
     box, drum = runs[0.16, "box"]["grid"], runs[0.16, "drum"]["grid"]
     assert box[2] == drum[2] and box[0] < drum[0]  # the same h; the box has no margin around the drum
@@ -132,7 +149,7 @@ def test_rk3_first_stages_solved_looser_keep_the_answer_for_fewer_iterations(dev
         steps = round(times[-1] / sim.plan.fluid_dt)
         results[stage_tolerance] = (float(np.interp(0.18, times, speeds)), sim.stepper.pressure_stats().total_iterations / steps)
     (speed, iterations), (loose_speed, loose_iterations) = results[None], results[1e-2]
-    assert speed > 0.3 * case.peak_speed
+    assert speed > 0.3 * case.terminal_speed
     assert abs(loose_speed / speed - 1.0) < 1e-4, results
     assert loose_iterations < 0.85 * iterations, results
 

@@ -161,10 +161,11 @@ def contact_force_sums(sim):
 
 
 def test_lane_and_plain_substep_kernels_agree(device):
-    """The two launch layouts of the substep kernel (make_dem_substep) compute the same forces and
+    """The launch layouts of the substep kernel (make_dem_substep) compute the same forces and
     torques: one substep from the same landed state (test_tiny's fill after 0.3 s, most spheres
-    touching), once per layout. On the CPU a block is one lane in the plain layout's order, so every
-    output is identical to the bit. On a GPU the 16-lane layout sums a sphere's K contact items in
+    touching; 40 spheres, so grouped blocks have padding groups), once per layout. On the CPU a block
+    is one lane in the plain layout's order, so every output is identical to the bit. On a GPU a
+    laned layout sums a sphere's K contact items in
     another order (per-lane partial sums, then a block reduction): any order of a float32 sum errs
     by at most (K - 1) eps sum_k |f_k| (eps = 2^-23), so two orders differ by less than
     2 K eps sum_k |f_k|; the velocity then differs by that times dt/m (angular velocity: times r dt/I,
@@ -181,17 +182,19 @@ def test_lane_and_plain_substep_kernels_agree(device):
     outputs = ("velocity_alt", "angular_velocity_alt", "position_alt", "tangential_spring", "wall_spring",
                "max_overlap")
     start = {name: getattr(s, name).numpy().copy() for name in inputs}
+    # (lanes, spheres per block); grouped blocks only on a GPU (a CPU block is one thread)
+    layouts = [(1, 1), (16, 1)] + ([(2, 64), (4, 32), (8, 16), (16, 8)] if wp.get_device(device).is_cuda else [])
     results = []
-    for lanes in (1, 16):
+    for lanes, group in layouts:
         for name in inputs:
             getattr(s, name).assign(start[name])
-        stepper.contact_lanes = lanes
+        stepper.contact_lanes, stepper.contact_group = lanes, group
         stepper._substep(0, forward=True)
         results.append({name: getattr(s, name).numpy().astype(np.float64) for name in outputs})
-    plain, lanes = results
+    plain = results[0]
     if not wp.get_device(device).is_cuda:
         for name in outputs:
-            np.testing.assert_array_equal(plain[name], lanes[name], err_msg=name)
+            np.testing.assert_array_equal(plain[name], results[1][name], err_msg=name)
         return
     eps, m = float(np.finfo(np.float32).eps), stepper.model
     dt, radius, gravity = m.dt, m.particle_radius.numpy().astype(float), np.linalg.norm(m.gravity)
@@ -207,12 +210,13 @@ def test_lane_and_plain_substep_kernels_agree(device):
     spin_bound = dt * inv_inertia * radius * force_bound + 2.0 * eps * (
         speed(plain["angular_velocity_alt"]) + speed(start["angular_velocity"]) + dt * inv_inertia * radius * force_sum)
     position_bound = dt * (velocity_bound + eps * speed(plain["velocity_alt"])) + 1e-15  # x + dt v_new in float64
-    assert (speed(lanes["velocity_alt"] - plain["velocity_alt"]) <= velocity_bound).all()
-    assert (speed(lanes["angular_velocity_alt"] - plain["angular_velocity_alt"]) <= spin_bound).all()
-    assert (speed(lanes["position_alt"] - plain["position_alt"]) <= position_bound).all()
-    for name in ("tangential_spring", "wall_spring", "max_overlap"):
-        np.testing.assert_allclose(lanes[name], plain[name], rtol=0.0, atol=32.0 * eps * np.abs(plain[name]).max(),
-                                   err_msg=name)
+    for layout, lanes in zip(layouts[1:], results[1:]):
+        assert (speed(lanes["velocity_alt"] - plain["velocity_alt"]) <= velocity_bound).all(), layout
+        assert (speed(lanes["angular_velocity_alt"] - plain["angular_velocity_alt"]) <= spin_bound).all(), layout
+        assert (speed(lanes["position_alt"] - plain["position_alt"]) <= position_bound).all(), layout
+        for name in ("tangential_spring", "wall_spring", "max_overlap"):
+            np.testing.assert_allclose(lanes[name], plain[name], rtol=0.0,
+                                       atol=32.0 * eps * np.abs(plain[name]).max(), err_msg=f"{name} {layout}")
 
 
 def test_lane_and_plain_layouts_run_identically_on_the_cpu(device):

@@ -21,17 +21,20 @@ from warp_tumbler.config import Config, config_from_dict
 
 @dataclass(frozen=True)
 class TenCateCase:
-    """One of ten Cate's four silicone oils: density [kg/m^3], dynamic viscosity [Pa s], and the
-    measured peak settling speed [m/s] of the 15 mm nylon sphere (1120 kg/m^3)."""
+    """One of ten Cate's four silicone oils: density [kg/m^3], dynamic viscosity [Pa s], and u_inf
+    [m/s], the terminal speed their 15 mm nylon sphere (1120 kg/m^3) would reach in an unbounded
+    liquid, as their table gives it (Abraham's drag law reproduces it: abraham_terminal_speed). Their
+    Re and St are formed with u_inf. It is not the peak measured in their box: the walls (box side
+    6.7 d) and the bottom keep that below u_inf, by their paper's own measurement."""
 
     name: str
     fluid_density: float
     viscosity: float
-    peak_speed: float
+    terminal_speed: float
 
     @property
     def reynolds(self) -> float:
-        return self.fluid_density * self.peak_speed * TEN_CATE_DIAMETER / self.viscosity
+        return self.fluid_density * self.terminal_speed * TEN_CATE_DIAMETER / self.viscosity
 
 
 TEN_CATE_DIAMETER = 0.015
@@ -42,6 +45,23 @@ TEN_CATE_CASES = {c.name: c for c in (
     TenCateCase("E3", 962.0, 0.113, 0.091),
     TenCateCase("E4", 960.0, 0.058, 0.128),
 )}
+
+
+def abraham_terminal_speed(case: TenCateCase, *, diameter: float = TEN_CATE_DIAMETER,
+                           particle_density: float = TEN_CATE_PARTICLE_DENSITY, gravity: float = 9.81) -> float:
+    """Terminal speed [m/s] of the sphere in an unbounded liquid with Abraham's (1970) drag law,
+    C_D = 24 / 9.06^2 (1 + 9.06 / Re^(1/2))^2: the buoyant weight balanced by the drag (bisection)."""
+    weight = (particle_density - case.fluid_density) * gravity * math.pi / 6.0 * diameter**3
+    low, high = 0.0, 10.0
+    for _ in range(100):
+        speed = 0.5 * (low + high)
+        reynolds = case.fluid_density * speed * diameter / case.viscosity
+        drag_coefficient = 24.0 / 9.06**2 * (1.0 + 9.06 / math.sqrt(reynolds)) ** 2
+        drag = 0.5 * case.fluid_density * speed**2 * math.pi / 4.0 * diameter**2 * drag_coefficient
+        low, high = (speed, high) if drag < weight else (low, speed)
+    return 0.5 * (low + high)
+
+
 CONTAINER_DIAMETER = 0.100
 CONTAINER_HEIGHT = 0.160
 RELEASE_HEIGHT = 0.120  # the sphere's centre above the bottom [m]
@@ -75,7 +95,8 @@ def settle_in_container(case: TenCateCase, *, device: str, cells_per_diameter: f
                         duration: float = 0.9, liquid: dict | None = None, diameter: float = TEN_CATE_DIAMETER,
                         particle_density: float = TEN_CATE_PARTICLE_DENSITY) -> dict:
     """Release from rest on the axis, RELEASE_HEIGHT (scaled) above the bottom; returns the speed
-    series and its peak beside ten Cate's (for the unscaled case)."""
+    series and its peak beside ten Cate's u_inf (for the unscaled case): peak_over_terminal is
+    peak / u_inf, which their measured peak in the box also falls short of 1 by (TenCateCase)."""
     from warp_tumbler.simulation import Simulation
 
     cfg = settling_container_scene(case, cells_per_diameter=cells_per_diameter, viscous_number=viscous_number,
@@ -99,5 +120,5 @@ def settle_in_container(case: TenCateCase, *, device: str, cells_per_diameter: f
     return {"case": case.name, "grid": list(grid.shape), "cells_per_diameter": diameter / grid.spacing,
             "fluid_dt": sim.plan.fluid_dt, "viscous_number": nu * sim.plan.fluid_dt / grid.spacing**2,
             "simulated_s": times[-1], "wall_s": wall, "time": times, "speed": speeds, "peak_speed": peak,
-            "peak_time": times[int(np.argmax(speeds))], "reference": case.peak_speed,
-            "error": peak / case.peak_speed - 1.0}
+            "peak_time": times[int(np.argmax(speeds))], "terminal_speed": case.terminal_speed,
+            "peak_over_terminal": peak / case.terminal_speed}

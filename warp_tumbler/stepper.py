@@ -166,6 +166,7 @@ class DEMStepper(Stepper):
         self.contact_total = wp.zeros(model.member_count, dtype=wp.int32, device=self.device)
         self.use_graph = use_graph
         self.contact_lanes = contact_lanes(n, self.device)
+        self.contact_group = 1  # spheres per block of the substep kernel (dem_kernels.make_dem_substep)
         # a sphere faster than its member's limit [m/s] raises FLAG_RUNAWAY (set before the block is captured)
         self.speed_limit_table = wp.zeros(model.member_count, dtype=float, device=self.device)
         self.speed_limit = speed_limit
@@ -225,9 +226,10 @@ class DEMStepper(Stepper):
                     substep_in_block, self.gravity, m.dt, m.rebuild_distance, m.overrun_distance,
                     s.tangential_spring, s.wall_spring, s.max_overlap],
             outputs=[*dst, s.rebuild_flag, s.member_rebuild, s.status_flags], device=self.device)
-        if self.contact_lanes > 1:
-            wp.launch_tiled(dem_kernels.dem_substep_lanes, dim=[m.particle_count], block_dim=self.contact_lanes,
-                            **arguments)
+        lanes, group = self.contact_lanes, self.contact_group
+        if lanes > 1 or group > 1:
+            wp.launch_tiled(dem_kernels.dem_substep_kernel(lanes, group), dim=[-(-m.particle_count // group)],
+                            block_dim=lanes * group, **arguments)
         else:
             wp.launch(dem_kernels.dem_substep, dim=m.particle_count, **arguments)
 
