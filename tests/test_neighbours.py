@@ -90,27 +90,28 @@ def test_contact_history_survives_rebuild(device):
     np.testing.assert_array_equal(s01, -s10)
 
 
-def test_contact_lanes_fall_to_one_on_the_cpu():
+def test_contact_layout_is_one_thread_per_sphere_on_the_cpu():
     """A CPU block is one lane anyway: dem_substep gets a plain launch of one thread per sphere."""
-    from warp_tumbler.stepper import contact_lanes
+    from warp_tumbler.stepper import contact_layout
 
-    assert contact_lanes(338, "cpu") == 1
-    assert contact_lanes(1, "cpu") == 1
+    assert contact_layout(338, "cpu") == (1, 1)
+    assert contact_layout(1, "cpu") == (1, 1)
+    assert contact_layout(100_000, "cpu") == (1, 1)
 
 
 @pytest.mark.gpu
-def test_contact_lanes_fill_small_scenes_and_fall_to_one_for_large(device):
-    """dem_substep's lanes per sphere on a GPU: 16 for the seed's 338 spheres and up to the budget,
-    one beyond (blocks of 2-8 lanes, one per sphere, ran slower than one lane: docs/BENCHMARKS.md,
-    Ensembles)."""
-    from warp_tumbler.stepper import CONTACT_THREADS_BUDGET, contact_lanes
+def test_contact_layout_fills_small_scenes_and_groups_large_ones(device):
+    """dem_substep's layout on a GPU: a block of 16 lanes per sphere for the seed's 338 spheres and up
+    to the budget, LARGE_LAYOUT beyond (blocks of 2-8 lanes, one per sphere, ran slower than one lane:
+    docs/BENCHMARKS.md, Ensembles)."""
+    from warp_tumbler.stepper import CONTACT_THREADS_BUDGET, LARGE_LAYOUT, contact_layout
 
-    assert contact_lanes(338, device) == 16
-    assert contact_lanes(100_000, device) == 1
+    assert contact_layout(338, device) == (16, 1)
+    assert contact_layout(100_000, device) == LARGE_LAYOUT
     edge = CONTACT_THREADS_BUDGET // 16
-    assert contact_lanes(edge, device) == 16 and contact_lanes(edge + 1, device) == 1
+    assert contact_layout(edge, device) == (16, 1) and contact_layout(edge + 1, device) == LARGE_LAYOUT
     for n in (1, 5000, 9000, 40_000):
-        assert contact_lanes(n, device) == (16 if 16 * n <= CONTACT_THREADS_BUDGET else 1)
+        assert contact_layout(n, device) == ((16, 1) if 16 * n <= CONTACT_THREADS_BUDGET else LARGE_LAYOUT)
 
 
 def landed_tiny_fill(device, lanes=1, duration=0.3):

@@ -45,23 +45,24 @@ def cell_capacity(model: DemModel) -> int:
     return int(max(8, per_axis**3))
 
 
-# lanes x spheres up to which dem_substep gets more than one lane per sphere (see contact_lanes)
+# lanes x spheres up to which dem_substep gives each sphere its own block of 16 lanes (contact_layout)
 CONTACT_THREADS_BUDGET = 65536
+# (lanes, spheres per block) past that budget: large drums and large ensembles
+LARGE_LAYOUT = (1, 1)
 
 
-def contact_lanes(particle_count: int, device) -> int:
-    """Threads per sphere in dem_substep: 16 while 16 x spheres stays within CONTACT_THREADS_BUDGET,
-    else one. A small bed cannot fill a GPU, and one thread's walk over its ~10 contacts is a long
-    dependent chain, so lanes pay there; in a large drum the idle lanes only cost issue slots. The
-    budget puts the switch near where 16 lanes' work equals one lane's latency (docs/BENCHMARKS.md,
-    DEM). Fewer lanes than 16 make blocks of 2 to 8 threads, one block per sphere, and so many
-    small blocks that the SMs' block slots run out first (an ensemble of 64 drums at 2 lanes ran 2.5x
-    slower than 128 at one: docs/BENCHMARKS.md, Ensembles). One lane is a plain launch of one thread
-    per sphere (kernels/dem.py make_dem_substep); the CPU always gets it (a CPU block is one lane anyway)."""
+def contact_layout(particle_count: int, device) -> tuple[int, int]:
+    """(lanes per sphere, spheres per block) of dem_substep (kernels/dem.py make_dem_substep).
+    A small bed cannot fill a GPU, and one thread's walk over its ~10 contacts is a long dependent
+    chain, so each sphere gets a block of 16 lanes while 16 x spheres stays within
+    CONTACT_THREADS_BUDGET (docs/BENCHMARKS.md, DEM). Past it LARGE_LAYOUT: one tiny block per sphere
+    would run out of the SMs' block slots first (an ensemble of 64 drums at 2 lanes, one sphere per
+    block, ran 2.5x slower than 128 at one lane: docs/BENCHMARKS.md, Ensembles). The CPU always gets
+    one thread per sphere (a CPU block is one lane anyway)."""
     if not wp.get_device(device).is_cuda:
-        return 1
+        return 1, 1
     lanes = dem_kernels.MAX_CONTACT_LANES
-    return lanes if lanes * particle_count <= CONTACT_THREADS_BUDGET else 1
+    return (lanes, 1) if lanes * particle_count <= CONTACT_THREADS_BUDGET else LARGE_LAYOUT
 
 
 class GraphStepper:
@@ -165,8 +166,8 @@ class DEMStepper(Stepper):
         self.scratch_spring = wp.zeros((k, n), dtype=wp.vec3, device=self.device)
         self.contact_total = wp.zeros(model.member_count, dtype=wp.int32, device=self.device)
         self.use_graph = use_graph
-        self.contact_lanes = contact_lanes(n, self.device)
-        self.contact_group = 1  # spheres per block of the substep kernel (dem_kernels.make_dem_substep)
+        # lanes per sphere and spheres per block of the substep kernel (contact_layout)
+        self.contact_lanes, self.contact_group = contact_layout(n, self.device)
         # a sphere faster than its member's limit [m/s] raises FLAG_RUNAWAY (set before the block is captured)
         self.speed_limit_table = wp.zeros(model.member_count, dtype=float, device=self.device)
         self.speed_limit = speed_limit
