@@ -29,7 +29,8 @@ import numpy as np
 import warp as wp
 
 from warp_tumbler.fluid_grid import FaceField, FluidGrid
-from warp_tumbler.immersed_boundary import CouplingOptions, ImmersedBoundary, MarkerSet, exact_solid_fraction
+from warp_tumbler.geometry import exact_solid_fraction
+from warp_tumbler.immersed_boundary import CouplingOptions, ImmersedBoundary, MarkerSet
 
 METHODS = [("corner", 2), ("subsample", 2), ("subsample", 3), ("subsample", 4)]
 

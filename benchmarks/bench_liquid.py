@@ -52,7 +52,7 @@ def phase_floors(stepper, iterations: int, launches: dict) -> dict:
 
 # The phases of a stage (liquid.LiquidStepper._stage) by the stepper's and solver's methods that launch them
 PHASE_METHODS = {
-    "dem": lambda stepper: [(stepper.dem, "record_block")],
+    "dem": lambda stepper: [(stepper.dem, "issue_block")],
     "forcing": lambda stepper: [(stepper, name) for name in ("_drive_walls", "_mixture_into", "force_to_spheres",
                                                              "force_to_surfaces", "force_to_drum", "move_spheres",
                                                              "rigidify")],
@@ -153,11 +153,11 @@ def main(argv=None):
     if wp.get_device(device).is_cuda and args.profile_blocks > 0:
         timer = PhaseTimer()
         with phases_timed(stepper, timer):
-            stepper.record_block()  # eager warm-up (the eager path's own first launches)
+            stepper.issue_block()  # eager warm-up (the eager path's own first launches)
             timer.active = True
             iterations_before = stepper.pressure_stats().total_iterations
             for _ in range(args.profile_blocks):
-                stepper.record_block()
+                stepper.issue_block()
             wp.synchronize_device(device)
         steps = 2 * args.profile_blocks
         launches = {name: timer.launches[name] / steps for name in timer.ms}

@@ -26,7 +26,7 @@ from bench_common import emit  # noqa: E402  (a sibling script module)
 from warp_tumbler.bench.cases import device_label
 from warp_tumbler.config import load_config
 from warp_tumbler.output import RunWriter
-from warp_tumbler.simulate_command import record
+from warp_tumbler.simulate_command import run_and_write
 from warp_tumbler.simulation import Simulation
 
 
@@ -34,7 +34,7 @@ def run_window(args, mode: str, out: Path) -> dict:
     cfg = load_config(args.scene, {"output.record_start": 0.0, "run.duration": args.window})
     sim = Simulation(cfg, device=args.device)
     writer = RunWriter(out, overwrite=True)
-    assert record(sim, writer, None, None, out=out, quiet=True, device=args.device,
+    assert run_and_write(sim, writer, None, None, out=out, quiet=True, device=args.device,
                   async_readout=mode == "async") == 0
     with h5py.File(out, "r") as f:
         wall = f["snapshots/wall_time"][:]

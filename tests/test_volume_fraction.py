@@ -2,7 +2,7 @@
 exact sphere-cube volume, on every staggered family (u, v, w control volumes and pressure cells),
 for both methods: the default smoothed 2^3 sub-sampling and the Kempe & Froehlich corner formula.
 
-The exact reference (markers.exact_ball_box_volume: exact disc-rectangle areas integrated in z
+The exact reference (geometry.exact_ball_box_volume: exact disc-rectangle areas integrated in z
 with breakpoints) is itself checked to tile the ball to ~1e-12 of its volume.
 """
 
@@ -13,7 +13,8 @@ import pytest
 import warp as wp
 
 from warp_tumbler.fluid_grid import FluidGrid
-from warp_tumbler.immersed_boundary import CouplingOptions, ImmersedBoundary, exact_ball_box_volume, exact_solid_fraction
+from warp_tumbler.geometry import exact_ball_box_volume, exact_solid_fraction
+from warp_tumbler.immersed_boundary import CouplingOptions, ImmersedBoundary
 
 H = 1.0e-3  # cell edge [m]
 METHODS = {"subsample": CouplingOptions(), "corner": CouplingOptions(solid_fraction="corner")}

@@ -250,7 +250,7 @@ class LiquidStepper(LiquidReadout, Stepper):
         weights, the forcing, F2 over span dt, P3."""
         dt = self.fluid_dt
         self.stage_span = stage.span
-        self.dem.record_block(substeps=round(stage.span * self.substeps_per_fluid_step))  # P1
+        self.dem.issue_block(substeps=round(stage.span * self.substeps_per_fluid_step))  # P1
         self._drive_walls()
         self._mixture_into(following, fields=not self.direct)  # P2: alpha, rho^{n+1}, mu^{n+1}
         if not self.direct:
@@ -453,7 +453,7 @@ class LiquidStepper(LiquidReadout, Stepper):
                   inputs=[markers.body, markers.offset, markers.force, markers.weight, markers.velocity],
                   outputs=[self.reaction_force, self.reaction_torque])
 
-    def record_block(self):
+    def issue_block(self):
         a, b = self.fluid_states
         self._fluid_step(a, b)
         self._fluid_step(b, a)

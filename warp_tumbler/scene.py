@@ -19,7 +19,8 @@ from warp_tumbler.config import Config, ConfigError, LiquidConfig
 from warp_tumbler.fluid import FluidModel
 from warp_tumbler.fluid_grid import FaceField, FluidGrid
 from warp_tumbler.pressure_solver import PressureOptions
-from warp_tumbler.immersed_boundary import CouplingOptions, MarkerSet, disc_rectangle_area
+from warp_tumbler.geometry import disc_rectangle_area
+from warp_tumbler.immersed_boundary import CouplingOptions, MarkerSet
 from warp_tumbler.dem_model import DemModel, build_model
 
 

@@ -185,7 +185,7 @@ def start_run(args: argparse.Namespace, rerun_target, log_every) -> int:
         writer = RunWriter(out, overwrite=args.overwrite)  # RunFileBusy (a UserError) if a writer came meanwhile
     except OSError as e:
         raise UserError(f"--out {out}: cannot create ({e.strerror or e})") from None
-    return record(sim, writer, logger, rerun_target, out=out, quiet=args.quiet, device=device,
+    return run_and_write(sim, writer, logger, rerun_target, out=out, quiet=args.quiet, device=device,
                   async_readout=args.readout == "async")
 
 
@@ -389,7 +389,7 @@ def warn(message: str):
     print(f"warp-tumbler: warning: {message}", file=sys.stderr)
 
 
-def record(sim, writer, logger, rerun_target, *, out: Path, quiet: bool, device: str, resumed: bool = False,
+def run_and_write(sim, writer, logger, rerun_target, *, out: Path, quiet: bool, device: str, resumed: bool = False,
            async_readout: bool = True) -> int:
     """Settle (a fresh run), then run to the end writing snapshots and checkpoints; the file is
     closed with the run's status whatever happens. async_readout: Simulation.run's (the writer uses
@@ -578,7 +578,7 @@ def resume(args: argparse.Namespace, rerun_target, log_every) -> int:
             recorded_stops = run.member_stops()
         for member in set(recorded_stops) - set(sim.member_stops):
             writer.clear_member_stop(member)
-    return record(sim, writer, logger, rerun_target, out=path, quiet=args.quiet, device=device, resumed=True,
+    return run_and_write(sim, writer, logger, rerun_target, out=path, quiet=args.quiet, device=device, resumed=True,
                   async_readout=args.readout == "async")
 
 

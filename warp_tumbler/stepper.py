@@ -66,18 +66,18 @@ def contact_layout(particle_count: int, device) -> tuple[int, int]:
 
 
 class GraphStepper:
-    """Replays `record_block` (the launches of one block) as a captured graph, or issues it eagerly."""
+    """Replays `issue_block` (the launches of one block) as a captured graph, or issues it eagerly."""
 
     device: str
     use_graph: bool
     graph = None
 
-    def record_block(self):
+    def issue_block(self):
         raise NotImplementedError
 
     def capture(self):
         with wp.ScopedCapture(device=self.device) as cap:
-            self.record_block()
+            self.issue_block()
         self.graph = cap.graph
 
     def advance(self, blocks: int = 1):
@@ -88,7 +88,7 @@ class GraphStepper:
             if self.use_graph:
                 wp.capture_launch(self.graph)
             else:
-                self.record_block()
+                self.issue_block()
 
 
 class Stepper(GraphStepper):
@@ -234,7 +234,7 @@ class DEMStepper(Stepper):
         else:
             wp.launch(dem_kernels.dem_substep, dim=m.particle_count, **arguments)
 
-    def record_block(self, substeps: int | None = None):
+    def issue_block(self, substeps: int | None = None):
         """Issue the launches of one block (used for capture and for eager stepping); `substeps`
         (even) in place of the stepper's own count: a liquid scheme's stage fills its span with them."""
         substeps = self.substeps if substeps is None else substeps
