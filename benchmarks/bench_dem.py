@@ -28,17 +28,18 @@ from warp_tumbler.config import config_from_dict, config_to_dict, load_config
 from warp_tumbler.simulation import Simulation
 
 
-def apply_lanes(sim, lanes: int, group: int = 0):
-    """Force the substep kernel's lanes per sphere (warp_tumbler.stepper.contact_lanes; 1 = one
-    thread per sphere) and spheres per block (group) for a comparison on one card; 0 keeps the
-    automatic choice."""
-    if not lanes and not group:
+def apply_lanes(sim, lanes: int, group: int = 0, max_registers: int | None = None):
+    """Force the substep kernel's lanes per sphere (warp_tumbler.stepper.contact_layout; 1 = one
+    thread per sphere), spheres per block (group) and CUDA register cap for a comparison on one card;
+    0 (None for the cap) keeps the automatic choice."""
+    if not lanes and not group and max_registers is None:
         return
     for stepper in {id(s): s for s in (sim.stepper, getattr(sim, "settle_stepper", None)) if s is not None}.values():
         if lanes:
             stepper.contact_lanes = lanes
         if group:
             stepper.contact_group = group
+        stepper.contact_max_registers = max_registers
         stepper.graph = None
 
 
@@ -183,14 +184,16 @@ SPHERE_BYTES, PARTNER_BYTES = 100 + 48 + 72, 28
 
 
 def parse_layouts(text: str):
-    """'auto,1x1,4x32' -> [None, (1, 1), (4, 32)]: lanes x spheres per block of the substep kernel."""
+    """'auto,1x1,4x32:128' -> [None, (1, 1, None), (4, 32, 128)]: lanes x spheres per block of the
+    substep kernel, and after a colon its CUDA register cap."""
     layouts = []
     for item in text.split(","):
         if item == "auto":
             layouts.append(None)
         else:
-            lanes, group = item.split("x")
-            layouts.append((int(lanes), int(group)))
+            shape, _, registers = item.partition(":")
+            lanes, group = shape.split("x")
+            layouts.append((int(lanes), int(group), int(registers) if registers else None))
     return layouts
 
 
@@ -240,6 +243,7 @@ def bench_ensemble(args):
                 "floor_drum_sim_s_per_wall_s": members * simulated / floor_s,
                 "bandwidth_B_per_s": args.bandwidth, "mean_listed_neighbours": listed,
                 "lanes": sim.stepper.contact_lanes, "spheres_per_block": sim.stepper.contact_group,
+                "max_registers": sim.stepper.contact_max_registers,
                 "member0_offset_from_alone_over_d": (float(np.abs(first - alone).max() / cfg.particles.diameter)
                                                      if alone is not None and index == 0 else None),
                 "max_overlap_over_d": sim.stepper.take_max_overlap() / cfg.particles.diameter,
@@ -270,7 +274,7 @@ def main(argv=None):
     e.add_argument("--measure", type=float, default=0.5, help="simulated s timed")
     e.add_argument("--substeps-per-launch", type=int, default=100)
     e.add_argument("--layouts", default="auto",
-                   help="substep layouts timed in turn: auto, or LANESxSPHERES_PER_BLOCK, comma-separated")
+                   help="substep layouts timed in turn: auto, or LANESxSPHERES_PER_BLOCK[:REGISTER_CAP], comma-separated")
     e.add_argument("--bandwidth", type=float, default=3.35e12, help="DRAM bandwidth for the floor [B/s] (H100 SXM)")
     for q in (d, g, a, e):
         q.add_argument("--device", default="cuda:0" if wp.is_cuda_available() else "cpu")

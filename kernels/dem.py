@@ -247,7 +247,7 @@ def wall_contact(
 # kernels
 
 
-def make_dem_substep(lanes: int = 1, spheres_per_block: int = 1):
+def make_dem_substep(lanes: int = 1, spheres_per_block: int = 1, max_registers: int | None = None):
     """The substep kernel in one launch layout, all from one source (wp.static picks at compile
     time; warp_tumbler.stepper.contact_layout chooses):
     - lanes = spheres_per_block = 1: a plain launch, one thread per sphere;
@@ -255,10 +255,12 @@ def make_dem_substep(lanes: int = 1, spheres_per_block: int = 1):
       threads: `lanes` threads share each sphere's contacts and its group of the block sums them.
       Groups of several spheres keep blocks large when lanes are few (one tiny block per sphere runs
       out of the SMs' block slots first). Grouped blocks need a GPU (a CPU block is one thread)."""
+    # max_registers: CUDA's per-thread register cap (__maxnreg__), None for the compiler's choice;
+    # it sets how many warps an SM holds (benchmarks/kernel_registers.py), not what is computed
     tiled = lanes > 1 or spheres_per_block > 1
     grouped = spheres_per_block > 1
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False, module="unique", cuda_max_registers=max_registers)
     def dem_substep(
         positions: wp.array(dtype=wp.vec3d),
         velocities: wp.array(dtype=wp.vec3),
@@ -420,11 +422,11 @@ def make_dem_substep(lanes: int = 1, spheres_per_block: int = 1):
 _substep_kernels = {}
 
 
-def dem_substep_kernel(lanes: int = 1, spheres_per_block: int = 1):
+def dem_substep_kernel(lanes: int = 1, spheres_per_block: int = 1, max_registers: int | None = None):
     """The substep kernel for one launch layout (made on first use, each its own module)."""
-    key = (lanes, spheres_per_block)
+    key = (lanes, spheres_per_block, max_registers)
     if key not in _substep_kernels:
-        _substep_kernels[key] = make_dem_substep(lanes, spheres_per_block)
+        _substep_kernels[key] = make_dem_substep(lanes, spheres_per_block, max_registers)
     return _substep_kernels[key]
 
 

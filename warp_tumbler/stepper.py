@@ -168,6 +168,7 @@ class DEMStepper(Stepper):
         self.use_graph = use_graph
         # lanes per sphere and spheres per block of the substep kernel (contact_layout)
         self.contact_lanes, self.contact_group = contact_layout(n, self.device)
+        self.contact_max_registers = None  # CUDA register cap of the substep kernel (None: the compiler's)
         # a sphere faster than its member's limit [m/s] raises FLAG_RUNAWAY (set before the block is captured)
         self.speed_limit_table = wp.zeros(model.member_count, dtype=float, device=self.device)
         self.speed_limit = speed_limit
@@ -229,10 +230,11 @@ class DEMStepper(Stepper):
             outputs=[*dst, s.rebuild_flag, s.member_rebuild, s.status_flags], device=self.device)
         lanes, group = self.contact_lanes, self.contact_group
         if lanes > 1 or group > 1:
-            wp.launch_tiled(dem_kernels.dem_substep_kernel(lanes, group), dim=[-(-m.particle_count // group)],
-                            block_dim=lanes * group, **arguments)
+            wp.launch_tiled(dem_kernels.dem_substep_kernel(lanes, group, self.contact_max_registers),
+                            dim=[-(-m.particle_count // group)], block_dim=lanes * group, **arguments)
         else:
-            wp.launch(dem_kernels.dem_substep, dim=m.particle_count, **arguments)
+            wp.launch(dem_kernels.dem_substep_kernel(1, 1, self.contact_max_registers), dim=m.particle_count,
+                      **arguments)
 
     def issue_block(self, substeps: int | None = None):
         """Issue the launches of one block (used for capture and for eager stepping); `substeps`
