@@ -6,6 +6,10 @@
 #  mu:  the particle friction mu = 0.3 ... 0.7 x MU_SEEDS seeds at 5 rpm, the seed's protocol (10 s).
 # PARTS="rpm mu" (default both, run side by side on the GPU).
 # There: source /tmp/devwarp/use.sh && bash benchmarks/gpu_table1.sh
+# The 96 drums of rpm need ~12.7M substeps: at the 2026-12-25 ensemble speed (~41 us per substep at
+# 96 members) ~520 s, more than one call gives. RESUME=1 continues $WORK/rpm.h5 (and mu.h5) from their
+# last checkpoint (1 s apart) on the same warm machine, so the job can span calls; a part whose file
+# is complete is analysed as it is.
 # Results in $OUT: table1.tar.gz (the reports, their figures and the simulate logs).
 set -uo pipefail
 OUT=${OUT:-/tmp/bench-out}
@@ -17,14 +21,24 @@ nvidia-smi --query-gpu=name --format=csv,noheader
 start=$(date +%s)
 pids=()
 if [[ " $PARTS " == *" rpm "* ]]; then
-  timeout "${A_TIMEOUT:-420}" warp-tumbler simulate air_seeds ${SEEDS:+--members $SEEDS} --device cuda:0 \
-    --out "$WORK/rpm.h5" --overwrite > "$WORK/rpm_simulate.txt" 2>&1 &
+  if [ "${RESUME:-0}" = 1 ] && [ -f "$WORK/rpm.h5" ]; then
+    timeout "${A_TIMEOUT:-420}" warp-tumbler simulate --resume "$WORK/rpm.h5" --device cuda:0 \
+      >> "$WORK/rpm_simulate.txt" 2>&1 &
+  else
+    timeout "${A_TIMEOUT:-420}" warp-tumbler simulate air_seeds ${SEEDS:+--members $SEEDS} --device cuda:0 \
+      --out "$WORK/rpm.h5" --overwrite > "$WORK/rpm_simulate.txt" 2>&1 &
+  fi
   pids+=($!)
 fi
 if [[ " $PARTS " == *" mu "* ]]; then
-  timeout "${B_TIMEOUT:-420}" warp-tumbler simulate air_5rpm --members "${MU_SEEDS:-8}" \
-    --sweep contact.friction=0.3,0.4,0.5,0.6,0.7 --device cuda:0 --out "$WORK/mu.h5" --overwrite \
-    > "$WORK/mu_simulate.txt" 2>&1 &
+  if [ "${RESUME:-0}" = 1 ] && [ -f "$WORK/mu.h5" ]; then
+    timeout "${B_TIMEOUT:-420}" warp-tumbler simulate --resume "$WORK/mu.h5" --device cuda:0 \
+      >> "$WORK/mu_simulate.txt" 2>&1 &
+  else
+    timeout "${B_TIMEOUT:-420}" warp-tumbler simulate air_5rpm --members "${MU_SEEDS:-8}" \
+      --sweep contact.friction=0.3,0.4,0.5,0.6,0.7 --device cuda:0 --out "$WORK/mu.h5" --overwrite \
+      > "$WORK/mu_simulate.txt" 2>&1 &
+  fi
   pids+=($!)
 fi
 for pid in "${pids[@]}"; do wait "$pid"; echo "an ensemble ended: exit $? after $(( $(date +%s) - start )) s"; done
