@@ -99,7 +99,7 @@ def test_liquid_resume_repeats_the_run(tmp_path, monkeypatch, device, liquid_run
     monkeypatch.undo()
     assert main(["simulate", "--resume", str(stopped), "--device", device, "--quiet"]) == 0
     with h5py.File(stopped, "r") as f:
-        assert "liquid/pressure_increment" in f["checkpoint"] and "liquid/stability_limits" in f["checkpoint"]
+        assert "liquid/pressure_increment" in f["checkpoint"] and "liquid/stability_record" in f["checkpoint"]
     assert_same_run(reference, stopped, exact=device == "cpu")
 
 

@@ -170,7 +170,7 @@ class StabilityReport:
 
     @classmethod
     def from_host(cls, lim: np.ndarray) -> "StabilityReport":
-        """From a host copy of the solver's limits and sticky record (record_arrays' stability_limits)."""
+        """From a host copy of the solver's limits and sticky record (record_arrays' stability_record)."""
         return cls(
             dt_cfl=float(lim[gk.LIM_DT_CFL]),
             dt_viscous=float(lim[gk.LIM_DT_VISCOUS]),
@@ -359,7 +359,7 @@ class FluidSolver:
         """name -> device array of what the solver carries from step to step outside the FluidState
         (checkpoints): the pressure solver's counters and scalars, the sticky stability record."""
         return {"pressure_counters": self.pressure._counters, "pressure_scalars": self.pressure._scalars,
-                "stability_limits": self._limits}
+                "stability_record": self._limits}
 
     # -- convenience --
 

@@ -74,7 +74,7 @@ class LiquidReadout:
         pressure solver's scalars and counters (the last solve's statistics). Copied on the stream;
         read with fluid.StabilityReport.from_host / PressureSolveStats.from_host."""
         record = self.solver.record_arrays()
-        return ({"stability_limits": record["stability_limits"]},
+        return ({"stability_record": record["stability_record"]},
                 {"midplane": self.midplane, **{name: record[name] for name in ("pressure_scalars", "pressure_counters")}})
 
     def enqueue_recorded_readout(self):
@@ -95,7 +95,7 @@ class LiquidReadout:
         stats = PressureSolveStats.from_host(readout["pressure_scalars"], readout["pressure_counters"])
         return dict(liquid_velocity_midplane=readout["midplane"], pressure_iterations=stats.iterations,
                     pressure_residual=stats.relative_residual, pressure_unconverged_solves=stats.unconverged_solves,
-                    fluid_worst_step_ratio=StabilityReport.from_host(readout["stability_limits"]).worst_ratio)
+                    fluid_worst_step_ratio=StabilityReport.from_host(readout["stability_record"]).worst_ratio)
 
     def metadata(self) -> dict:
         g = self.grid
@@ -108,7 +108,7 @@ class LiquidReadout:
     def nonfinite_locations(self, readout: dict) -> list[str]:
         from warp_tumbler.fluid import StabilityReport
 
-        report = StabilityReport.from_host(readout["stability_limits"])
+        report = StabilityReport.from_host(readout["stability_record"])
         return [self._locate_nonfinite_liquid()] if report.nonfinite_checks else []
 
     def check_limits(self, readout: dict, during: str):
@@ -119,7 +119,7 @@ class LiquidReadout:
 
         if "pressure_counters" in readout:
             self._check_pressure_solves(during, readout)
-        if not StabilityReport.from_host(readout["stability_limits"]).violations:
+        if not StabilityReport.from_host(readout["stability_record"]).violations:
             return
         try:
             self.solver.raise_if_unstable()

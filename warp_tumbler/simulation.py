@@ -557,7 +557,7 @@ class Simulation:
     def _peak_rate(readout: dict) -> float:
         from warp_tumbler.fluid import StabilityReport
 
-        return StabilityReport.from_host(readout["stability_limits"]).peak_rate
+        return StabilityReport.from_host(readout["stability_record"]).peak_rate
 
     def _advance_interval(self, point: int):
         """Launch the snapshot interval from `point`: the plan's blocks, or (live) the controller's
