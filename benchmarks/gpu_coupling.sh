@@ -8,6 +8,8 @@
 #            d/h 10 at 0.1 and 0.01
 #   towed    the towed sphere at d/h 10 across nu dt/h^2: Re 0.5 (D = 4 d, Euler; 0.1, 0.05, 0.02), Re 10 and 50
 #            (D = 6 d, RK3, whose step is free of Euler's central-advection cap; 0.1, 0.05, 0.02, 0.01)
+#   stokes   the towed sphere in creeping flow, Re 0.05 in D = 4 d, d/h 6, 8, 10, 12 at nu dt/h^2 0.1, against
+#            Haberman & Sayre's exact drag (bench_drag's relative_to_haberman_stokes; the tube screens inertia)
 # There: source /tmp/devwarp/use.sh && PARTS="dt" bash benchmarks/gpu_coupling.sh; results in $OUT/coupling.jsonl
 set -uo pipefail
 OUT=${OUT:-/tmp/bench-out}
@@ -48,6 +50,13 @@ if has towed; then
     2>&1 | grep -v "^RESULT" | tail -n 4
   timeout 150 $D --reynolds 10 50 --tube-ratio 6 --travel 8 --window 3 --time-scheme rk3 \
     --viscous-number 0.1 0.05 0.02 0.01 --max-wall 130 2>&1 | grep -v "^RESULT" | tail -n 9
+fi
+if has stokes; then
+  timeout 300 python3 bench_drag.py --reynolds 0.05 --tube-ratio 4 --travel 3 --window 1 --viscous-number 0.1 \
+    --cells-per-diameter 6 8 10 12 --max-wall 280 --out "$OUT/stokes.jsonl" 2>&1 | grep -v "^RESULT" | tail -n 5
+  python3 -c "import json,sys; [print(r['cells_per_diameter'], round(r['drag_coefficient'], 3), round(r['haberman_stokes'], 3),
+    f\"{100 * r['relative_to_haberman_stokes']:+.2f}%\") for r in map(json.loads, open(sys.argv[1])) if 'drag_coefficient' in r]" \
+    "$OUT/stokes.jsonl"
 fi
 if has cost; then  # the oil drum's step: the seed's coupling and direct forcing on the same card
   for coupling in seed direct; do
