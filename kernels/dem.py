@@ -386,10 +386,13 @@ def make_dem_substep(lanes: int = 1, spheres_per_block: int = 1, max_registers: 
         if wp.static(grouped):
             group = thread // wp.static(lanes)
             shape = (wp.static(spheres_per_block), wp.static(lanes))
-            force = wp.tile_extract(wp.tile_sum(wp.tile_reshape(wp.tile(force, preserve_type=True), shape=shape), axis=1), group)
-            torque = wp.tile_extract(wp.tile_sum(wp.tile_reshape(wp.tile(torque, preserve_type=True), shape=shape), axis=1), group)
-            largest_overlap = wp.tile_extract(
-                wp.tile_reduce(wp.max, wp.tile_reshape(wp.tile(largest_overlap), shape=shape), axis=1), group)
+            # (spheres, lanes) tiles of the block's values, summed along the lanes; each thread takes its sphere's
+            forces = wp.tile_reshape(wp.tile(force, preserve_type=True), shape=shape)
+            torques = wp.tile_reshape(wp.tile(torque, preserve_type=True), shape=shape)
+            overlaps = wp.tile_reshape(wp.tile(largest_overlap), shape=shape)
+            force = wp.tile_extract(wp.tile_sum(forces, axis=1), group)
+            torque = wp.tile_extract(wp.tile_sum(torques, axis=1), group)
+            largest_overlap = wp.tile_extract(wp.tile_reduce(wp.max, overlaps, axis=1), group)
         largest_overlap = wp.max(max_overlap[i], largest_overlap)
 
         if lane == 0 and in_range:
