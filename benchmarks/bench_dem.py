@@ -289,8 +289,9 @@ def main(argv=None):
     if args.fast_math:
         from warp_tumbler.kernels import dem
 
-        for layout in ((1, 1), (16, 1)):  # each its own ("unique") module
-            dem.dem_substep_kernel(*layout).module.options["fast_math"] = True
+        for layout in ((1, 1), (16, 1)):  # each its own ("unique") module, with and without the film
+            for lubrication in (True, False):
+                dem.dem_substep_kernel(*layout, lubrication=lubrication).module.options["fast_math"] = True
     {"drum": bench_drum, "large": bench_large, "anatomy": bench_anatomy, "ensemble": bench_ensemble}[args.what](args)
 
 

@@ -1,11 +1,12 @@
 """The DEM substep kernel's registers per thread, as CUDA compiles it, and what they let an SM hold:
 a check that needs no GPU (Warp's NVRTC compiles the PTX here, ptxas from a CUDA toolkit assembles
-it). Prints per layout (lanes x spheres per block) and register cap: registers, spill bytes, shared
-memory, and resident warps and threads per SM on the chosen card (sm_90: H100/H200, 65536 registers,
-64 warps and 32 blocks per SM). A one-lane launch is a block of 256 threads.
+it). Prints per layout (lanes x spheres per block), lubrication film (compiled out of a dry scene's
+kernel) and register cap: registers, spill bytes, shared memory, and resident warps and threads per
+SM on the chosen card (sm_90: H100/H200, 65536 registers, 64 warps and 32 blocks per SM). A one-lane
+launch is a block of 256 threads.
 
-    python benchmarks/kernel_registers.py                       # the shipped layouts, no cap
-    python benchmarks/kernel_registers.py --layouts 1x1,4x32 --caps none,128,96
+    python benchmarks/kernel_registers.py                       # the layouts, dry and wet, no cap
+    python benchmarks/kernel_registers.py --layouts 1x1,4x32 --caps none,128,96 --film off
 
 ptxas older than Warp's NVRTC refuses the PTX's .version; the PTX is then relabelled to the version
 ptxas names (the instructions are those of sm_90, which both know).
@@ -58,6 +59,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--layouts", default="1x1,16x1,2x64,4x32,8x16,16x8")
     p.add_argument("--caps", default="none", help="register caps, comma-separated ('none': the compiler's choice)")
+    p.add_argument("--film", default="off,on", help="the lubrication film compiled in (on) or out (off, dry scenes)")
     p.add_argument("--arch", type=int, default=90)
     args = p.parse_args(argv)
     if shutil.which("ptxas") is None:
@@ -67,12 +69,12 @@ def main(argv=None):
     from warp_tumbler.kernels import dem
 
     print(f"sm_{args.arch}, warp {wp.config.version}")
-    print(f"{'layout':>7} {'cap':>5} {'registers':>9} {'spill B':>8} {'smem B':>7} {'block':>6} {'warps/SM':>9} {'threads/SM':>10}")
+    print(f"{'layout':>7} {'film':>4} {'cap':>5} {'registers':>9} {'spill B':>8} {'smem B':>7} {'block':>6} {'warps/SM':>9} {'threads/SM':>10}")
     for item in args.layouts.split(","):
         lanes, group = (int(v) for v in item.split("x"))
-        for cap_text in args.caps.split(","):
+        for film, cap_text in ((f, c) for f in args.film.split(",") for c in args.caps.split(",")):
             cap = None if cap_text == "none" else int(cap_text)
-            kernel = dem.make_dem_substep(lanes, group, cap)
+            kernel = dem.make_dem_substep(lanes, group, cap, lubrication=film == "on")
             block = lanes * group if (lanes, group) != (1, 1) else 256
             kernel.module.options["block_dim"] = block
             with tempfile.TemporaryDirectory() as folder:
@@ -82,7 +84,7 @@ def main(argv=None):
             spills = sum(int(v) for v in re.findall(r"(\d+) bytes spill stores", report))
             smem = re.search(r"(\d+) bytes smem", report)
             warps, threads = resident(registers, block)
-            print(f"{item:>7} {cap_text:>5} {registers:>9} {spills:>8} {int(smem.group(1)) if smem else 0:>7} "
+            print(f"{item:>7} {film:>4} {cap_text:>5} {registers:>9} {spills:>8} {int(smem.group(1)) if smem else 0:>7} "
                   f"{block:>6} {warps:>9} {threads:>10}")
 
 

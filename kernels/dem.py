@@ -247,7 +247,8 @@ def wall_contact(
 # kernels
 
 
-def make_dem_substep(lanes: int = 1, spheres_per_block: int = 1, max_registers: int | None = None):
+def make_dem_substep(lanes: int = 1, spheres_per_block: int = 1, max_registers: int | None = None,
+                     lubrication: bool = True):
     """The substep kernel in one launch layout, all from one source (wp.static picks at compile
     time; warp_tumbler.stepper.contact_layout chooses):
     - lanes = spheres_per_block = 1: a plain launch, one thread per sphere;
@@ -256,7 +257,9 @@ def make_dem_substep(lanes: int = 1, spheres_per_block: int = 1, max_registers: 
       Groups of several spheres keep blocks large when lanes are few (one tiny block per sphere runs
       out of the SMs' block slots first). Grouped blocks need a GPU (a CPU block is one thread)."""
     # max_registers: CUDA's per-thread register cap (__maxnreg__), None for the compiler's choice;
-    # it sets how many warps an SM holds (benchmarks/kernel_registers.py), not what is computed
+    # it sets how many warps an SM holds (benchmarks/kernel_registers.py), not what is computed.
+    # lubrication=False compiles the sub-grid film out: a dry scene's laws have no film (viscosity 0,
+    # so the film adds exact zeros), and without it the kernel needs 11 fewer registers
     tiled = lanes > 1 or spheres_per_block > 1
     grouped = spheres_per_block > 1
 
@@ -354,7 +357,8 @@ def make_dem_substep(lanes: int = 1, spheres_per_block: int = 1, max_registers: 
                     largest_overlap = wp.max(largest_overlap, overlap)
                 else:
                     tangential_spring[k, i] = wp.vec3(0.0)
-                    force += pair_lubrication_force(particle_law, offset, r, r_j, v, velocities[j])
+                    if wp.static(lubrication):
+                        force += pair_lubrication_force(particle_law, offset, r, r_j, v, velocities[j])
             else:
                 # the cylinder and both end plates, moving with the drum
                 wall = item - count
@@ -370,8 +374,9 @@ def make_dem_substep(lanes: int = 1, spheres_per_block: int = 1, max_registers: 
                     largest_overlap = wp.max(largest_overlap, overlap)
                 else:
                     wall_spring[wall, i] = wp.vec3(0.0)
-                    wall_velocity = drum_wall_velocity(omega_drum, point)
-                    force += wall_lubrication_force(wall_law, overlap, normal, v - wall_velocity, r)
+                    if wp.static(lubrication):
+                        wall_velocity = drum_wall_velocity(omega_drum, point)
+                        force += wall_lubrication_force(wall_law, overlap, normal, v - wall_velocity, r)
             if wp.static(grouped):
                 item += wp.static(lanes)
             elif wp.static(tiled):
@@ -425,11 +430,12 @@ def make_dem_substep(lanes: int = 1, spheres_per_block: int = 1, max_registers: 
 _substep_kernels = {}
 
 
-def dem_substep_kernel(lanes: int = 1, spheres_per_block: int = 1, max_registers: int | None = None):
+def dem_substep_kernel(lanes: int = 1, spheres_per_block: int = 1, max_registers: int | None = None,
+                       lubrication: bool = True):
     """The substep kernel for one launch layout (made on first use, each its own module)."""
-    key = (lanes, spheres_per_block, max_registers)
+    key = (lanes, spheres_per_block, max_registers, lubrication)
     if key not in _substep_kernels:
-        _substep_kernels[key] = make_dem_substep(lanes, spheres_per_block, max_registers)
+        _substep_kernels[key] = make_dem_substep(lanes, spheres_per_block, max_registers, lubrication)
     return _substep_kernels[key]
 
 

@@ -185,10 +185,12 @@ def test_substep_applies_equal_and_opposite_film_forces(device):
     """Two spheres approaching head-on in the middle of a large drum, a film's width apart: with
     lubrication both slow down and their velocities stay exact negatives of each other after 400
     substeps (the kernel applies each pair force to both, negated bit for bit); with it switched off
-    nothing acts before they touch, so the velocities are unchanged to the last bit."""
+    nothing acts before they touch, so the velocities are unchanged to the last bit. The stepper
+    compiles the film into its substep kernel only when a law has one (contact_lubrication): the
+    kernel without it, forced onto the lubricated pair, leaves them unchanged too."""
     speed = 0.05
     results = {}
-    for enabled in (True, False):
+    for enabled, film in ((True, None), (False, None), (True, False)):
         cfg = lubricated_scene(2, enabled=enabled)
         t_c, dt = dem_step_limits(cfg)
         model = build_model(cfg, device=device, dt=dt)
@@ -197,13 +199,17 @@ def test_substep_applies_equal_and_opposite_film_forces(device):
         v = np.array([[speed, 0.0, 0.0], [-speed, 0.0, 0.0]], np.float32)
         state = make_state(model, x, v, control=Control.from_config(cfg))
         stepper = DEMStepper(model, state, substeps=400, use_graph=False)
+        assert stepper.contact_lubrication == enabled
+        if film is not None:
+            stepper.contact_lubrication = film
         stepper.advance(1)
-        results[enabled] = (state.velocity.numpy().copy(), state.max_overlap.numpy().max())
-    wet, overlap = results[True]
+        results[enabled, film] = (state.velocity.numpy().copy(), state.max_overlap.numpy().max())
+    wet, overlap = results[True, None]
     np.testing.assert_array_equal(wet[0], -wet[1])
     assert 0.0 < wet[0, 0] < 0.995 * speed and overlap == 0.0
-    dry, _ = results[False]
-    np.testing.assert_array_equal(dry, np.array([[speed, 0, 0], [-speed, 0, 0]], np.float32))
+    unchanged = np.array([[speed, 0, 0], [-speed, 0, 0]], np.float32)
+    np.testing.assert_array_equal(results[False, None][0], unchanged)
+    np.testing.assert_array_equal(results[True, False][0], unchanged)
 
 
 def test_neighbour_list_reaches_the_lubrication_cutoff(device):

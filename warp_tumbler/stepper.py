@@ -169,6 +169,9 @@ class DEMStepper(Stepper):
         # lanes per sphere and spheres per block of the substep kernel (contact_layout)
         self.contact_lanes, self.contact_group = contact_layout(n, self.device)
         self.contact_max_registers = None  # CUDA register cap of the substep kernel (None: the compiler's)
+        # the sub-grid lubrication film only where a member's law has one (a dry scene compiles it out)
+        self.contact_lubrication = any(law.lubrication_viscosity > 0.0
+                                       for law in (*model.particle_laws, *model.wall_laws))
         # a sphere faster than its member's limit [m/s] raises FLAG_RUNAWAY (set before the block is captured)
         self.speed_limit_table = wp.zeros(model.member_count, dtype=float, device=self.device)
         self.speed_limit = speed_limit
@@ -230,11 +233,11 @@ class DEMStepper(Stepper):
             outputs=[*dst, s.rebuild_flag, s.member_rebuild, s.status_flags], device=self.device)
         lanes, group = self.contact_lanes, self.contact_group
         if lanes > 1 or group > 1:
-            wp.launch_tiled(dem_kernels.dem_substep_kernel(lanes, group, self.contact_max_registers),
-                            dim=[-(-m.particle_count // group)], block_dim=lanes * group, **arguments)
+            kernel = dem_kernels.dem_substep_kernel(lanes, group, self.contact_max_registers, self.contact_lubrication)
+            wp.launch_tiled(kernel, dim=[-(-m.particle_count // group)], block_dim=lanes * group, **arguments)
         else:
-            wp.launch(dem_kernels.dem_substep_kernel(1, 1, self.contact_max_registers), dim=m.particle_count,
-                      **arguments)
+            kernel = dem_kernels.dem_substep_kernel(1, 1, self.contact_max_registers, self.contact_lubrication)
+            wp.launch(kernel, dim=m.particle_count, **arguments)
 
     def issue_block(self, substeps: int | None = None):
         """Issue the launches of one block (used for capture and for eager stepping); `substeps`
