@@ -28,9 +28,10 @@ Positions are float64 (vec3d), everything else float32: a sphere creeping at 1e-
 formed in float64 from the centres, then carried in float32.
 
 Each substep is one kernel: sphere i gathers its contact forces, integrates itself, and writes its
-new state into the other half of a pair of ping-pong buffers. One kernel source, two launch layouts
-(make_dem_substep; warp_tumbler.stepper.contact_lanes picks): one thread per sphere, or a block of
-up to MAX_CONTACT_LANES threads per sphere, one contact each, summed by a block reduction.
+new state into the other half of a pair of ping-pong buffers. One kernel source, several launch
+layouts (make_dem_substep; warp_tumbler.stepper.contact_layout picks): one thread per sphere, a block
+of up to MAX_CONTACT_LANES threads per sphere (one contact each, summed by a block reduction), or
+blocks of several spheres with a few lanes each; a dry scene's kernel leaves the lubrication film out.
 """
 
 import warp as wp
@@ -41,7 +42,7 @@ WALL_CYLINDER = wp.constant(0)
 WALL_PLATE_LOW = wp.constant(1)
 WALL_PLATE_HIGH = wp.constant(2)
 WALL_SLOTS = 3
-# most threads per sphere in dem_substep (warp_tumbler.stepper.contact_lanes picks): the listed
+# most threads per sphere in dem_substep (warp_tumbler.stepper.contact_layout picks): the listed
 # partners (~7 in a bed) plus the three walls then take one lane each
 MAX_CONTACT_LANES = 16
 
