@@ -29,9 +29,9 @@ def test_defaults_are_breugems_and_the_seed_stays_selectable():
 def test_ten_cates_reference_speeds_are_the_unbounded_terminal_speeds():
     """ten Cate's tabulated speeds (TEN_CATE_CASES) are u_inf, the terminal speed in an unbounded
     liquid from Abraham's drag law, not peaks measured in their box: the law gives each to within
-    half a unit of the table's last digit (0.5 mm/s; it gives 38.3, 59.9, 90.6, 128.4 mm/s). A
-    confined peak would sit below it by the box's wall effect, so a simulated peak is compared to
-    u_inf as a ratio (settle_in_container's peak_over_terminal), not as an error."""
+    half a unit of the table's last digit (0.5 mm/s; it gives 38.3, 59.9, 90.6, 128.4 mm/s). So a
+    simulated peak in the box is reported as a ratio to u_inf (settle_in_container's
+    peak_over_terminal), not as an error against a measurement."""
     for case in TEN_CATE_CASES.values():
         assert abs(abraham_terminal_speed(case) - case.terminal_speed) <= 5.0e-4, case.name
     # and the bisection is the drag law's root: drag = buoyant weight at the returned speed

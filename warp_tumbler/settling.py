@@ -24,8 +24,8 @@ class TenCateCase:
     """One of ten Cate's four silicone oils: density [kg/m^3], dynamic viscosity [Pa s], and u_inf
     [m/s], the terminal speed their 15 mm nylon sphere (1120 kg/m^3) would reach in an unbounded
     liquid, as their table gives it (Abraham's drag law reproduces it: abraham_terminal_speed). Their
-    Re and St are formed with u_inf. It is not the peak measured in their box: the walls (box side
-    6.7 d) and the bottom keep that below u_inf, by their paper's own measurement."""
+    Re and St are formed with u_inf. It is a drag law's number, not a peak measured in their box (side
+    6.7 d); how the measured peaks compare with it is open (docs/COUPLING.md)."""
 
     name: str
     fluid_density: float
@@ -96,7 +96,7 @@ def settle_in_container(case: TenCateCase, *, device: str, cells_per_diameter: f
                         particle_density: float = TEN_CATE_PARTICLE_DENSITY) -> dict:
     """Release from rest on the axis, RELEASE_HEIGHT (scaled) above the bottom; returns the speed
     series and its peak beside ten Cate's u_inf (for the unscaled case): peak_over_terminal is
-    peak / u_inf, which their measured peak in the box also falls short of 1 by (TenCateCase)."""
+    peak / u_inf (TenCateCase)."""
     from warp_tumbler.simulation import Simulation
 
     cfg = settling_container_scene(case, cells_per_diameter=cells_per_diameter, viscous_number=viscous_number,
