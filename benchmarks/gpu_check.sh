@@ -15,7 +15,8 @@ cd "$(dirname "$0")/.."
 TESTS=(tests/test_contact_laws.py tests/test_moving_walls.py tests/test_static_stack.py tests/test_neighbours.py
        tests/test_drum.py tests/test_consistency.py tests/test_liquid.py tests/test_ibm.py tests/test_marker_passes.py
        tests/test_fluid_pressure.py tests/test_fluid_flows.py tests/test_async_snapshots.py tests/test_direct_forcing.py
-       tests/test_time_schemes.py tests/test_ensemble.py)
+       tests/test_time_schemes.py tests/test_ensemble.py
+       tests/test_lubrication.py::test_substep_applies_equal_and_opposite_film_forces)
 WARP_TUMBLER_TEST_DEVICE=cuda:0 timeout "${TEST_TIMEOUT:-420}" python3 -m pytest -q -p no:cacheprovider -rfEs \
   --junitxml="$OUT/cuda_tests.xml" "${TESTS[@]}" > "$OUT/cuda_tests.txt" 2>&1
 tests_status=$?
