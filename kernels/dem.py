@@ -440,9 +440,6 @@ def dem_substep_kernel(lanes: int = 1, spheres_per_block: int = 1, max_registers
     return _substep_kernels[key]
 
 
-dem_substep = dem_substep_kernel()  # one thread per sphere: the CPU, large drums
-
-
 @wp.struct
 class CellGrid:
     """A uniform grid of cells at least one search radius wide over the drum's bounding box, one

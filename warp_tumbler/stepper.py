@@ -232,11 +232,10 @@ class DEMStepper(Stepper):
                     s.tangential_spring, s.wall_spring, s.max_overlap],
             outputs=[*dst, s.rebuild_flag, s.member_rebuild, s.status_flags], device=self.device)
         lanes, group = self.contact_lanes, self.contact_group
+        kernel = dem_kernels.dem_substep_kernel(lanes, group, self.contact_max_registers, self.contact_lubrication)
         if lanes > 1 or group > 1:
-            kernel = dem_kernels.dem_substep_kernel(lanes, group, self.contact_max_registers, self.contact_lubrication)
             wp.launch_tiled(kernel, dim=[-(-m.particle_count // group)], block_dim=lanes * group, **arguments)
         else:
-            kernel = dem_kernels.dem_substep_kernel(1, 1, self.contact_max_registers, self.contact_lubrication)
             wp.launch(kernel, dim=m.particle_count, **arguments)
 
     def issue_block(self, substeps: int | None = None):
