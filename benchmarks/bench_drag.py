@@ -29,16 +29,10 @@ from bench_common import emit  # noqa: E402  (a sibling script module)
 
 from warp_tumbler.config import config_from_dict
 from warp_tumbler.scene import fluid_grid_for
-from warp_tumbler.drag import TowedSphere, drag_coefficient, haberman_factor, schiller_naumann, tube_drag_factor
+from warp_tumbler.drag import (TowedSphere, drag_coefficient, haberman_drag_coefficient, schiller_naumann,
+                               tube_drag_factor)
 from warp_tumbler.kernels import coupling as ck
 from warp_tumbler.simulation import Simulation, SimulationError
-
-
-def haberman_stokes(reynolds: float, tube_ratio: float) -> float:
-    """C_D of creeping flow past a sphere on the axis of a tube, 24/Re times Haberman & Sayre's
-    factor at r/R = 1/tube_ratio: exact as Re -> 0, where the tube also screens Oseen's inertial
-    correction (which SN's 0.15 Re^0.687 adds unbounded)."""
-    return 24.0 / reynolds * haberman_factor(1.0 / tube_ratio)
 
 
 def step_label(case: TowedSphere) -> str:
@@ -99,6 +93,7 @@ def run_case(case: TowedSphere, device: str) -> dict:
     steps = round(t[-1] / sim.plan.fluid_dt)
     cells = stepper.grid.cell_count
     reynolds = case.fluid_density * case.speed * case.diameter / case.viscosity
+    creeping = haberman_drag_coefficient(reynolds, 1.0 / case.tube_ratio)
     return {
         "bench": "drag", "device": f"{device} ({wp.get_device(device).name})",
         "reynolds": reynolds, "cells_per_diameter": case.cells_per_diameter, "tube_ratio": case.tube_ratio,
@@ -113,8 +108,7 @@ def run_case(case: TowedSphere, device: str) -> dict:
         "drag_coefficient": drag, "reference": reference, "relative_error": drag / reference - 1.0,
         "schiller_naumann": schiller_naumann(reynolds), "tube_factor": tube_drag_factor(1.0 / case.tube_ratio, reynolds),
         # creeping flow's exact answer in the tube (Haberman & Sayre), the reference as Re -> 0
-        "haberman_stokes": haberman_stokes(reynolds, case.tube_ratio),
-        "relative_to_haberman_stokes": drag / haberman_stokes(reynolds, case.tube_ratio) - 1.0,
+        "haberman_stokes": creeping, "relative_to_haberman_stokes": drag / creeping - 1.0,
         "window_halves_drift": halves[1] / halves[0] - 1.0,
         "side_force_ratio": float(np.hypot(force[0], force[1]) / abs(force[2])),
         "torque_d_over_drag": float(np.linalg.norm((torque[b] - torque[a]) / span) / (abs(force[2]) * case.diameter)),

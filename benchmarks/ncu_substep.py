@@ -12,6 +12,8 @@ import time
 
 import warp as wp
 
+from bench_dem import apply_lanes, parse_layouts  # noqa: E402  (a sibling script module)
+
 from warp_tumbler.config import load_config
 from warp_tumbler.ensemble import build_ensemble
 from warp_tumbler.simulation import Simulation
@@ -23,9 +25,7 @@ start = time.perf_counter()
 sim.settle()
 print(f"settled {members} members in {time.perf_counter() - start:.1f} s", flush=True)
 if len(sys.argv) > 2:
-    shape, _, cap = sys.argv[2].partition(":")
-    sim.stepper.contact_lanes, sim.stepper.contact_group = (int(v) for v in shape.split("x"))
-    sim.stepper.contact_max_registers = int(cap) if cap else None
+    apply_lanes(sim, *parse_layouts(sys.argv[2])[0])
 sim.stepper.advance(max(1, round(0.05 / sim.plan.block_time)))
 wp.synchronize()
 print("layout", sim.stepper.contact_lanes, sim.stepper.contact_group, sim.stepper.contact_max_registers, flush=True)

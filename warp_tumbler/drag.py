@@ -23,6 +23,13 @@ def haberman_factor(radius_ratio: float) -> float:
     return (1.0 - 0.75857 * x**5) / (1.0 + f)
 
 
+def haberman_drag_coefficient(reynolds: float, radius_ratio: float) -> float:
+    """C_D of creeping flow past a sphere on the axis of a tube, 24/Re times Haberman & Sayre's
+    factor at x = r/R: exact as Re -> 0, where the tube also screens the Oseen inertia that
+    Schiller-Naumann's 0.15 Re^0.687 adds unbounded."""
+    return 24.0 / reynolds * haberman_factor(radius_ratio)
+
+
 def di_felice_speed_factor(diameter_ratio: float, reynolds: float) -> float:
     """Terminal speed of a sphere settling on the axis of a long tube over its unbounded terminal
     speed, lambda = d/D (Di Felice 1996, Int. J. Multiphase Flow 22, 527; data Re 0.1-1000):
