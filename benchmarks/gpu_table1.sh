@@ -20,26 +20,25 @@ PARTS=${PARTS:-"rpm mu"}
 nvidia-smi --query-gpu=name --format=csv,noheader
 start=$(date +%s)
 pids=()
-if [[ " $PARTS " == *" rpm "* ]]; then
-  if [ "${RESUME:-0}" = 1 ] && [ -f "$WORK/rpm.h5" ]; then
-    timeout "${A_TIMEOUT:-420}" warp-tumbler simulate --resume "$WORK/rpm.h5" --device cuda:0 \
-      >> "$WORK/rpm_simulate.txt" 2>&1 &
+# start_part NAME TIMEOUT SIMULATE-ARGS...: a fresh run into $WORK/NAME.h5, or with RESUME=1 and the file
+# there its continuation from the last checkpoint; in the background, its pid appended to pids
+start_part() {
+  local name=$1 limit=$2
+  shift 2
+  if [ "${RESUME:-0}" = 1 ] && [ -f "$WORK/$name.h5" ]; then
+    timeout "$limit" warp-tumbler simulate --resume "$WORK/$name.h5" --device cuda:0 \
+      >> "$WORK/${name}_simulate.txt" 2>&1 &
   else
-    timeout "${A_TIMEOUT:-420}" warp-tumbler simulate air_seeds ${SEEDS:+--members $SEEDS} --device cuda:0 \
-      --out "$WORK/rpm.h5" --overwrite > "$WORK/rpm_simulate.txt" 2>&1 &
+    timeout "$limit" warp-tumbler simulate "$@" --device cuda:0 --out "$WORK/$name.h5" --overwrite \
+      > "$WORK/${name}_simulate.txt" 2>&1 &
   fi
   pids+=($!)
+}
+if [[ " $PARTS " == *" rpm "* ]]; then
+  start_part rpm "${A_TIMEOUT:-420}" air_seeds ${SEEDS:+--members $SEEDS}
 fi
 if [[ " $PARTS " == *" mu "* ]]; then
-  if [ "${RESUME:-0}" = 1 ] && [ -f "$WORK/mu.h5" ]; then
-    timeout "${B_TIMEOUT:-420}" warp-tumbler simulate --resume "$WORK/mu.h5" --device cuda:0 \
-      >> "$WORK/mu_simulate.txt" 2>&1 &
-  else
-    timeout "${B_TIMEOUT:-420}" warp-tumbler simulate air_5rpm --members "${MU_SEEDS:-8}" \
-      --sweep contact.friction=0.3,0.4,0.5,0.6,0.7 --device cuda:0 --out "$WORK/mu.h5" --overwrite \
-      > "$WORK/mu_simulate.txt" 2>&1 &
-  fi
-  pids+=($!)
+  start_part mu "${B_TIMEOUT:-420}" air_5rpm --members "${MU_SEEDS:-8}" --sweep contact.friction=0.3,0.4,0.5,0.6,0.7
 fi
 for pid in "${pids[@]}"; do wait "$pid"; echo "an ensemble ended: exit $? after $(( $(date +%s) - start )) s"; done
 tail -n 2 "$WORK"/*_simulate.txt
