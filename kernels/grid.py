@@ -178,13 +178,35 @@ def velocity_with_wall(u: Array3, v: Array3, w: Array3, grid: Grid, wall_omega: 
 
 
 @wp.func
+def cell_viscous_stress(mu: Array3, h: float, c: wp.vec3i, u_lo: float, u_hi: float) -> float:
+    """Normal viscous stress 2 mu d_d u_d at cell centre ``c`` from the d-faces either side [Pa]."""
+    return 2.0 * mu[c[0], c[1], c[2]] * (u_hi - u_lo) / h
+
+
+@wp.func
+def edge_viscous_stress(mu: Array3, n: wp.vec3i, h: float, d: int, t: int, qe: wp.vec3i,
+                        ud_lo: float, ud_hi: float, ut_lo: float, ut_hi: float) -> float:
+    """Shear stress mu (d_t u_d + d_d u_t) at the (d, t) edge ``qe`` [Pa]."""
+    return interp_edge(mu, n, d, t, qe) * ((ud_hi - ud_lo) + (ut_hi - ut_lo)) / h
+
+
+@wp.func
+def edge_velocities(u: Array3, v: Array3, w: Array3, grid: Grid, wall_omega: wp.array(dtype=wp.float32), d: int, t: int,
+                    qe: wp.vec3i) -> wp.vec4:
+    """(u_d below, u_d above, u_t before, u_t after) the (d, t) edge ``qe``, no-slip ghosts past a wall."""
+    ed = unit(d)
+    return wp.vec4(velocity_with_wall(u, v, w, grid, wall_omega, d, qe - unit(t)), velocity_with_wall(u, v, w, grid, wall_omega, d, qe),
+                   face_value(u, v, w, t, qe - ed), face_value(u, v, w, t, qe))
+
+
+@wp.func
 def cell_momentum_flux(u: Array3, v: Array3, w: Array3, rho: Array3, mu: Array3, h: float, d: int, c: wp.vec3i) -> float:
     """d-momentum flux through the d-side of a d-face control volume, at cell centre ``c``:
     normal viscous stress 2 mu d_d u_d minus advective flux rho u_d u_d [Pa]."""
     u_lo = face_value(u, v, w, d, c)
     u_hi = face_value(u, v, w, d, c + unit(d))
     u_c = 0.5 * (u_lo + u_hi)
-    return 2.0 * mu[c[0], c[1], c[2]] * (u_hi - u_lo) / h - rho[c[0], c[1], c[2]] * u_c * u_c
+    return cell_viscous_stress(mu, h, c, u_lo, u_hi) - rho[c[0], c[1], c[2]] * u_c * u_c
 
 
 @wp.func
@@ -196,12 +218,12 @@ def edge_momentum_flux(
     mu (d_t u_d + d_d u_t) minus cross advective flux rho u_t u_d [Pa]."""
     n = grid.shape
     h = grid.spacing
-    ed = unit(d)
-    ud_lo = velocity_with_wall(u, v, w, grid, wall_omega, d, qe - unit(t))
-    ud_hi = velocity_with_wall(u, v, w, grid, wall_omega, d, qe)
-    ut_lo = face_value(u, v, w, t, qe - ed)
-    ut_hi = face_value(u, v, w, t, qe)
-    stress = interp_edge(mu, n, d, t, qe) * ((ud_hi - ud_lo) + (ut_hi - ut_lo)) / h
+    e = edge_velocities(u, v, w, grid, wall_omega, d, t, qe)
+    ud_lo = e[0]
+    ud_hi = e[1]
+    ut_lo = e[2]
+    ut_hi = e[3]
+    stress = edge_viscous_stress(mu, n, h, d, t, qe, ud_lo, ud_hi, ut_lo, ut_hi)
     advective = interp_edge(rho, n, d, t, qe) * (0.5 * (ud_lo + ud_hi)) * (0.5 * (ut_lo + ut_hi))
     return stress - advective
 
@@ -219,6 +241,26 @@ def momentum_tendency(
             u, v, w, rho, mu, grid, wall_omega, d, t, q
         )
     return flux / h + interp_face(rho, grid.shape, d, q) * gravity[d]
+
+
+@wp.func
+def viscous_tendency(u: Array3, v: Array3, w: Array3, mu: Array3, grid: Grid, wall_omega: wp.array(dtype=wp.float32), d: int,
+                     q: wp.vec3i) -> float:
+    """div(mu (grad u_d + d_d u)) on interior face ``q`` [N/m^3]: the viscous share of momentum_tendency."""
+    h = grid.spacing
+    n = grid.shape
+    ed = unit(d)
+    lo = q - ed
+    u_q = face_value(u, v, w, d, q)
+    flux = cell_viscous_stress(mu, h, q, u_q, face_value(u, v, w, d, q + ed)) - cell_viscous_stress(mu, h, lo, face_value(u, v, w, d, lo), u_q)
+    for s in range(1, 3):
+        t = (d + s) % 3
+        hi = q + unit(t)
+        e_hi = edge_velocities(u, v, w, grid, wall_omega, d, t, hi)
+        e_lo = edge_velocities(u, v, w, grid, wall_omega, d, t, q)
+        flux += edge_viscous_stress(mu, n, h, d, t, hi, e_hi[0], e_hi[1], e_hi[2], e_hi[3]) - edge_viscous_stress(
+            mu, n, h, d, t, q, e_lo[0], e_lo[1], e_lo[2], e_lo[3])
+    return flux / h
 
 
 # --- kernels -------------------------------------------------------------------------------
@@ -243,6 +285,7 @@ def make_advance_momentum(component: int):
         weight_current: float,
         weight_previous: float,
         span: float,
+        viscosity_implicit: int,
         u: Array3,
         v: Array3,
         w: Array3,
@@ -263,7 +306,9 @@ def make_advance_momentum(component: int):
         rho^{k+1} u~ = rho^k u^k + dt (a G^k + b G^{k-1} - c grad p^k), G including ``force``
         [N/m^3] if ``has_force``; (a, b, c) = (weight_current, weight_previous, span), the stage's
         weights (fluid.STAGES). AB2 takes (1, 0) until the state holds a G (its first step is Euler).
-        Euler stores no G; AB2 and RK3 store G^k in tendency_out."""
+        Euler stores no G; AB2 and RK3 store G^k in tendency_out. With ``viscosity_implicit`` the
+        viscous part V of G is taken at weight c from u^k and left out of the stored G (RK3; for
+        Euler a = c = 1 changes nothing): the predictor viscous_correction_* starts from."""
         axis = wp.static(component)  # a compile-time constant: the branches on it fold away
         i, j, k = wp.tid()
         q = wp.vec3i(i, j, k)
@@ -276,11 +321,20 @@ def make_advance_momentum(component: int):
             g += force[i, j, k]
         explicit = g
         if scheme != SCHEME_EULER:
-            tendency_out[i, j, k] = g
+            # Crank-Nicolson viscosity: the multistep weights take the rest of G; the viscous term
+            # enters at the stage's span from u^k, and viscous_correction makes it the CN average
+            stored = g
+            viscous = float(0.0)
+            if viscosity_implicit != 0:
+                viscous = viscous_tendency(u, v, w, mu, grid, wall_omega, axis, q)
+                stored = g - viscous
+            tendency_out[i, j, k] = stored
             if has_tendency_prev[0] != 0:
-                explicit = weight_current * g + weight_previous * tendency_prev[i, j, k]
+                explicit = weight_current * stored + weight_previous * tendency_prev[i, j, k]
             elif scheme == SCHEME_RK3:
-                explicit = weight_current * g
+                explicit = weight_current * stored
+            if viscosity_implicit != 0:
+                explicit += span * viscous
         pressure_gradient = grad_face(pressure, axis, q, grid.spacing)
         if scheme == SCHEME_RK3:  # a stage advances span * dt of the pressure's impulse
             pressure_gradient = span * pressure_gradient
@@ -320,6 +374,166 @@ def make_correct_velocity(component: int):
 
 correct_velocity = tuple(make_correct_velocity(component) for component in range(3))
 """One kernel per velocity component (make_correct_velocity); launch correct_velocity[axis]."""
+
+
+# --- Crank-Nicolson viscosity ----------------------------------------------------------------
+# The Laplacian part L x = div(mu grad x) of the viscous term taken implicitly over a stage:
+# rho^{k+1} u* = (predictor) + (c dt / 2) (L u* - L u^k), which for the predictor u~ of
+# advance_momentum (viscosity explicit at weight c) is (rho^{k+1} - beta L) delta = beta L (u~ - u^k),
+# u* = u~ + delta, beta = c dt / 2 (Rai & Moin 1991; Uhlmann 2005). The rest of the viscous term,
+# div(mu d_d u), stays explicit (zero for uniform mu and div u = 0). delta is 0 on the walls, so
+# past a wall its ghost is -delta. Jacobi: the matrix is strictly diagonally dominant, and the
+# sweeps needed for a tolerance follow from the bound 6 b / (1 + 6 b) of the iteration's max-norm,
+# b = beta mu_max / (rho_min h^2) (viscous_sweep_count).
+
+VISCOUS_MU_MAX = wp.constant(0)
+VISCOUS_RHO_MIN = wp.constant(1)
+VISCOUS_EXTREMA_COUNT = 2
+VISCOUS_LAST_SWEEPS = wp.constant(0)  # counters: sweeps of the last solve
+VISCOUS_CAPPED = wp.constant(1)  # solves stopped at the sweep cap (sticky)
+VISCOUS_COUNTERS = 2
+
+
+@wp.func
+def face_at(a: Array3, q: wp.vec3i) -> float:
+    return a[q[0], q[1], q[2]]
+
+
+@wp.func
+def diffusion_stencil(x: Array3, mu: Array3, n: wp.vec3i, d: int, q: wp.vec3i) -> wp.vec2:
+    """h^2 L x on interior d-face ``q`` as (sum over the six neighbours of coefficient x neighbour,
+    the diagonal's weight): L x = (s - w x_q) / h^2, x = 0 on the walls (ghost -x past one)."""
+    ed = unit(d)
+    mu_hi = mu[q[0], q[1], q[2]]
+    lo = q - ed
+    mu_lo = mu[lo[0], lo[1], lo[2]]
+    neighbours = mu_hi * face_at(x, q + ed) + mu_lo * face_at(x, lo)  # 0 at a wall face
+    diagonal = mu_hi + mu_lo
+    for s in range(1, 3):
+        t = (d + s) % 3
+        et = unit(t)
+        mu_after = interp_edge(mu, n, d, t, q + et)
+        mu_before = interp_edge(mu, n, d, t, q)
+        if q[t] + 1 < n[t]:
+            neighbours += mu_after * face_at(x, q + et)
+            diagonal += mu_after
+        else:
+            diagonal += 2.0 * mu_after
+        if q[t] > 0:
+            neighbours += mu_before * face_at(x, q - et)
+            diagonal += mu_before
+        else:
+            diagonal += 2.0 * mu_before
+    return wp.vec2(neighbours, diagonal)
+
+
+def make_viscous_correction_start(component: int):
+    """viscous_correction_start for the velocity component ``component`` (PER_AXIS)."""
+
+    @wp.kernel(name=f"viscous_correction_start_{component}")
+    def viscous_correction_start(n: wp.vec3i, h: float, beta: float, mu: Array3, rho_next: Array3, predicted: Array3,
+                                 start: Array3, rhs: Array3, delta: Array3):
+        """rhs = beta L (u~ - u^k) and the first Jacobi sweep from delta = 0, delta = rhs / diagonal."""
+        axis = wp.static(component)
+        i, j, k = wp.tid()
+        q = wp.vec3i(i, j, k)
+        if is_wall_face(n, axis, q):
+            rhs[i, j, k] = 0.0
+            delta[i, j, k] = 0.0
+            return
+        scale = beta / (h * h)
+        new = diffusion_stencil(predicted, mu, n, axis, q)
+        old = diffusion_stencil(start, mu, n, axis, q)
+        r = scale * ((new[0] - new[1] * predicted[i, j, k]) - (old[0] - old[1] * start[i, j, k]))
+        rhs[i, j, k] = r
+        delta[i, j, k] = r / (interp_face(rho_next, n, axis, q) + scale * new[1])
+
+    return viscous_correction_start
+
+
+def make_viscous_correction_sweep(component: int):
+    """viscous_correction_sweep for the velocity component ``component`` (PER_AXIS)."""
+
+    @wp.kernel(name=f"viscous_correction_sweep_{component}")
+    def viscous_correction_sweep(n: wp.vec3i, h: float, beta: float, mu: Array3, rho_next: Array3, rhs: Array3,
+                                 delta_in: Array3, delta_out: Array3):
+        """One Jacobi sweep of (rho^{k+1} - beta L) delta = rhs."""
+        axis = wp.static(component)
+        i, j, k = wp.tid()
+        q = wp.vec3i(i, j, k)
+        if is_wall_face(n, axis, q):
+            delta_out[i, j, k] = 0.0
+            return
+        scale = beta / (h * h)
+        a = diffusion_stencil(delta_in, mu, n, axis, q)
+        delta_out[i, j, k] = (rhs[i, j, k] + scale * a[0]) / (interp_face(rho_next, n, axis, q) + scale * a[1])
+
+    return viscous_correction_sweep
+
+
+viscous_correction_start = tuple(make_viscous_correction_start(component) for component in range(3))
+viscous_correction_sweep = tuple(make_viscous_correction_sweep(component) for component in range(3))
+
+
+@wp.kernel
+def add_field(a: Array3, b: Array3):
+    """a += b (same shape)."""
+    i, j, k = wp.tid()
+    a[i, j, k] = a[i, j, k] + b[i, j, k]
+
+
+@wp.kernel
+def viscous_extrema(stride: int, count: int, mu: wp.array(dtype=wp.float32), rho: wp.array(dtype=wp.float32),
+                    extrema: wp.array(dtype=wp.float32)):
+    """Block-reduced mu_max and rho_min over the cells (flat views; launched tiled, grid stride)."""
+    block, lane = wp.tid()
+    mu_max = float(0.0)
+    rho_min = BIG
+    for index in range(block * wp.block_dim() + lane, count, stride):
+        mu_max = wp.max(mu_max, mu[index])
+        rho_min = wp.min(rho_min, rho[index])
+    mu_max = wp.tile_max(wp.tile(mu_max))[0]
+    rho_min = wp.tile_min(wp.tile(rho_min))[0]
+    if lane == 0:
+        wp.atomic_max(extrema, VISCOUS_MU_MAX, mu_max)
+        wp.atomic_min(extrema, VISCOUS_RHO_MIN, rho_min)
+
+
+@wp.func
+def reset_viscous_extrema(extrema: wp.array(dtype=wp.float32)):
+    extrema[VISCOUS_MU_MAX] = 0.0
+    extrema[VISCOUS_RHO_MIN] = BIG
+
+
+@wp.kernel
+def init_viscous_extrema(extrema: wp.array(dtype=wp.float32)):
+    reset_viscous_extrema(extrema)
+
+
+@wp.kernel
+def viscous_sweep_count(h: float, beta: float, tolerance: float, max_sweeps: int, extrema: wp.array(dtype=wp.float32),
+                        pairs_left: wp.array(dtype=wp.int32), counters: wp.array(dtype=wp.int32)):
+    """One thread: the Jacobi sweeps that bring the error below ``tolerance`` of delta, from the
+    iteration's max-norm bound (the first sweep is viscous_correction_start's; the rest run in
+    pairs); counts a solve that the cap ``max_sweeps`` stops short. Resets the extrema."""
+    b = 6.0 * beta * extrema[VISCOUS_MU_MAX] / (extrema[VISCOUS_RHO_MIN] * h * h)
+    reset_viscous_extrema(extrema)
+    contraction = b / (1.0 + b)
+    sweeps = int(1)
+    if contraction > 0.0:
+        sweeps = wp.max(1, int(wp.ceil(wp.log(tolerance) / wp.log(contraction))))
+    if sweeps > max_sweeps:
+        sweeps = max_sweeps
+        counters[VISCOUS_CAPPED] = counters[VISCOUS_CAPPED] + 1
+    pairs = sweeps / 2  # 1 + 2 pairs >= sweeps
+    pairs_left[0] = pairs
+    counters[VISCOUS_LAST_SWEEPS] = 1 + 2 * pairs
+
+
+@wp.kernel
+def count_down(counter: wp.array(dtype=wp.int32)):
+    """One thread: one pass of a loop run under wp.capture_while done."""
+    counter[0] = counter[0] - 1
 
 
 @wp.kernel
@@ -434,7 +648,7 @@ def reset_extrema(extrema: wp.array(dtype=wp.float32)):
 
 
 @wp.kernel
-def stability_limits(h: float, dt: float, cfl: float, scheme: int, extrema: wp.array(dtype=wp.float32),
+def stability_limits(h: float, dt: float, cfl: float, scheme: int, viscosity_implicit: int, extrema: wp.array(dtype=wp.float32),
                      limits: wp.array(dtype=wp.float32)):
     """One thread: the scheme's explicit limits from the extrema, the sticky worst dt/limit and the
     violation count; then resets the extrema for the next check.
@@ -442,13 +656,17 @@ def stability_limits(h: float, dt: float, cfl: float, scheme: int, extrema: wp.a
     Euler and AB2 (no imaginary extent) need viscosity to damp central advection: dt <= 2 nu / |u|^2
     (von Neumann for Euler). RK3 contains the diamond with corners i sqrt(3) and -2.513 (its edge has
     |g| <= 1, so every rectangle of eigenvalues whose corner lies on it), so its advection slot holds
-    dt <= 1 / (S / (sqrt(3) h) + 12 nu / (2.513 h^2)), advection and viscosity together."""
+    dt <= 1 / (S / (sqrt(3) h) + 12 nu / (2.513 h^2)), advection and viscosity together.
+
+    With Crank-Nicolson viscosity (``viscosity_implicit``) no viscous limit holds: RK3 keeps the
+    imaginary extent alone, sqrt(3) h / S, and Euler dt <= 2 nu / |u|^2, whose von Neumann bound is
+    the same with the viscous term implicit (tests/test_time_schemes.py)."""
     speed_sum = extrema[EXT_SPEED_SUM]
     dt_cfl = BIG
     if speed_sum > 0.0:
         dt_cfl = cfl * h / speed_sum
     dt_viscous = BIG
-    if extrema[EXT_MU_MAX] > 0.0:
+    if extrema[EXT_MU_MAX] > 0.0 and viscosity_implicit == 0:
         if scheme == SCHEME_EULER:
             dt_viscous = extrema[EXT_RHO_MIN] * h * h / (6.0 * extrema[EXT_MU_MAX])
         elif scheme == SCHEME_AB2:

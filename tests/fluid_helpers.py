@@ -66,12 +66,12 @@ def box_density(x, y, z):
     return 919.0 * (1.0 + 0.85 * (1.0 + np.cos(np.pi * x) * np.cos(np.pi * y) * np.cos(np.pi * z)))
 
 
-def box_viscosity(x, y, z):
-    """Smooth dynamic viscosity [Pa s], varying by a factor 3 (tests the variable-mu stress)."""
-    return 18.0 * (1.0 + 0.5 * np.sin(np.pi * x) * np.sin(np.pi * y) * np.cos(np.pi * z) + 0.5 * x)
+def box_viscosity(x, y, z, scale: float = 1.0):
+    """Smooth dynamic viscosity [Pa s], varying by a factor 3 (tests the variable-mu stress), times ``scale``."""
+    return scale * 18.0 * (1.0 + 0.5 * np.sin(np.pi * x) * np.sin(np.pi * y) * np.cos(np.pi * z) + 0.5 * x)
 
 
-def momentum_terms(axis: int, x, y, z):
+def momentum_terms(axis: int, x, y, z, viscosity_scale: float = 1.0):
     """At the given points, for the d = ``axis`` component of U:
     (rho U_d, div(rho U U_d), div(mu (grad U_d + d_d U))) [kg/m^2/s, N/m^3 per (m/s)^2, N/m^3 per m/s]."""
     pts = (x, y, z)
@@ -81,7 +81,7 @@ def momentum_terms(axis: int, x, y, z):
     )
 
     def stress(j):
-        return lambda a, b, c: box_viscosity(a, b, c) * (
+        return lambda a, b, c: box_viscosity(a, b, c, viscosity_scale) * (
             derivative(lambda *q: box_flow(axis, *q), (a, b, c), j) + derivative(lambda *q: box_flow(j, *q), (a, b, c), axis)
         )
 
@@ -91,12 +91,13 @@ def momentum_terms(axis: int, x, y, z):
 
 class BoxFlowForcing:
     """Body force that makes u(x, t) = T(t) amplitude U(x) an exact solution (p = 0, g = 0) of
-    d(rho u)/dt + div(rho u u) = div(mu (grad u + grad u^T)) + f, with T(t) = 1 + 0.5 sin(omega t)."""
+    d(rho u)/dt + div(rho u u) = div(mu (grad u + grad u^T)) + f, with T(t) = 1 + 0.5 sin(omega t),
+    mu = box_viscosity times ``viscosity_scale``."""
 
-    def __init__(self, grid, *, amplitude: float, omega: float):
+    def __init__(self, grid, *, amplitude: float, omega: float, viscosity_scale: float = 1.0):
         self.amplitude = amplitude
         self.omega = omega
-        self.terms = [momentum_terms(axis, *grid.face_centres(axis)) for axis in range(3)]
+        self.terms = [momentum_terms(axis, *grid.face_centres(axis), viscosity_scale) for axis in range(3)]
         self.exact_shape = [box_flow(axis, *grid.face_centres(axis)) for axis in range(3)]
 
     def time_factor(self, t):

@@ -134,6 +134,11 @@ def test_impossible_scenes_are_refused():
     with pytest.raises(ConfigError, match=r"\[liquid\] pressure_stage_tolerance = 0.01: needs time_scheme = \"rk3\""):
         config_from_dict(data)
     data = base()
+    data["liquid"] = {"density": 919.0, "kinematic_viscosity": 7.0e-5, "time_step": 4.0e-4, "time_scheme": "ab2",
+                      "viscosity_scheme": "crank_nicolson"}
+    with pytest.raises(ConfigError, match=r"\[liquid\] viscosity_scheme = \"crank_nicolson\": needs time_scheme"):
+        config_from_dict(data)
+    data = base()
     data["output"] = {"record_start": 5.0}
     with pytest.raises(ConfigError, match=r"\[output\] record_start = 5.0: after the end of the run"):
         config_from_dict(data)

@@ -131,6 +131,24 @@ def test_rk3_settling_speed_barely_moves_with_a_four_times_larger_step(device):
     assert 0.0 < speeds[0.16, "box"] / speeds[0.16, "drum"] - 1.0 < 0.05, speeds
 
 
+def test_crank_nicolson_viscosity_in_the_coupling_converges_and_costs_step_consistency(device):
+    """E3 at d/h = 4 with RK3 and the viscous term Crank-Nicolson ([liquid] viscosity_scheme), the
+    markers forcing u~ before the implicit correction (Uhlmann 2005): at nu dt/h^2 = 0.04 the speed
+    0.18 s after release lies within 1% of explicit RK3's (measured +0.4%: the two schemes meet as
+    dt -> 0). The fluid step moves it more than explicit RK3's 1.8% from 0.04 to 0.16 (measured
+    +3.8%: the correction leaves a slip at the markers of order nu dt/h^2 of the stage's change of
+    velocity): a regression band of 6%, which fails if that slip grows."""
+    case = TEN_CATE_CASES["E3"]
+    rk3 = {"time_scheme": "rk3", "cfl_number": 1.7}
+    speeds = {(number, scheme): speed_at(settle_in_container(case, device=device, cells_per_diameter=4.0,
+                                                             viscous_number=number, duration=READ_DURATION,
+                                                             liquid={**rk3, "viscosity_scheme": scheme}), 0.18)
+              for number, scheme in ((0.04, "explicit"), (0.04, "crank_nicolson"), (0.16, "crank_nicolson"))}
+    assert speeds[0.04, "explicit"] > 0.3 * case.terminal_speed
+    assert abs(speeds[0.04, "crank_nicolson"] / speeds[0.04, "explicit"] - 1.0) < 0.01, speeds
+    assert 0.0 < speeds[0.16, "crank_nicolson"] / speeds[0.04, "crank_nicolson"] - 1.0 < 0.06, speeds
+
+
 def test_rk3_first_stages_solved_looser_keep_the_answer_for_fewer_iterations(device):
     """[liquid] pressure_stage_tolerance: RK3's first two pressure solves to 1e-2, the last to
     pressure_tolerance (1e-4 here), so each step still ends as divergence-free. E3 at d/h 4,

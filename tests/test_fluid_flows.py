@@ -18,13 +18,15 @@ AMPLITUDE = 0.3  # manufactured flow: |u| up to ~1.4 m/s in the unit box
 OMEGA = 20.0  # [rad/s] its time modulation T(t) = 1 + 0.5 sin(OMEGA t)
 
 
-def unit_box_solver(n, *, device, scheme="euler", tolerance=1e-7, cfl_number=0.5):
+def unit_box_solver(n, *, device, scheme="euler", tolerance=1e-7, cfl_number=0.5, viscosity_scheme="explicit",
+                    viscosity_scale=1.0):
     grid = FluidGrid(shape=(n, n, n), spacing=1.0 / n)
     model = FluidModel(grid=grid, gravity=(0.0, 0.0, 0.0), time_scheme=scheme, cfl_number=cfl_number,
+                       viscosity_scheme=viscosity_scheme, viscous_tolerance=1e-6,
                        pressure=PressureOptions(tolerance=tolerance))
     solver = FluidSolver(model, device=device)
     x = grid.cell_centres()
-    states = [solver.state(density=fh.box_density(*x), viscosity=fh.box_viscosity(*x)) for _ in range(2)]
+    states = [solver.state(density=fh.box_density(*x), viscosity=fh.box_viscosity(*x, viscosity_scale)) for _ in range(2)]
     return grid, solver, states
 
 
@@ -58,13 +60,15 @@ def test_momentum_operator_second_order(n, device):
     assert errors[0] / errors[1] >= 3.5, errors
 
 
-def run_box_flow(n, *, scheme, dt, steps, device, tolerance=1e-7, cfl_number=0.5, omega=OMEGA):
+def run_box_flow(n, *, scheme, dt, steps, device, tolerance=1e-7, cfl_number=0.5, omega=OMEGA, viscosity_scheme="explicit",
+                 viscosity_scale=1.0):
     """March the manufactured flow from its exact (discretely solenoidal) initial field; the forcing
     is one of the explicit terms, evaluated at each stage's start (t_n; RK3 also t_n + 8/15 dt and
     t_n + 2/3 dt)."""
     grid, solver, (state, scratch) = unit_box_solver(n, scheme=scheme, tolerance=tolerance, cfl_number=cfl_number,
+                                                     viscosity_scheme=viscosity_scheme, viscosity_scale=viscosity_scale,
                                                      device=device)
-    forcing = fh.BoxFlowForcing(grid, amplitude=AMPLITUDE, omega=omega)
+    forcing = fh.BoxFlowForcing(grid, amplitude=AMPLITUDE, omega=omega, viscosity_scale=viscosity_scale)
     state.velocity.assign([f.astype(np.float32) for f in fh.box_flow_discrete_curl(grid, AMPLITUDE * forcing.time_factor(0.0)[0])])
     starts = stage_starts(solver.stages)
     stage_forces = [FaceField.zeros(grid, device=device) for _ in starts]
@@ -119,6 +123,27 @@ def test_time_error_shrinks_at_scheme_order(scheme, order, dts, omega, device):
     changes = [max(np.abs(a - b).max() for a, b in zip(runs[i], runs[i + 1])) for i in range(2)]
     rate = math.log2(changes[0] / changes[1])
     assert abs(rate - order) <= 0.2, (changes, rate)
+
+
+def test_crank_nicolson_viscosity_converges_to_the_explicit_solution_at_the_schemes_order(device):
+    """The manufactured flow with 20 times the viscosity (nu up to 0.78 m^2/s; explicit RK3's
+    viscous limit 1.05 ms on 16^3): explicit RK3 at 0.6 ms as the reference, then RK3 and Euler with
+    Crank-Nicolson viscosity at 24, 12 and 6 ms, 6 to 23 times past that limit. Their distance
+    from the reference falls at the order of the scheme with implicit viscosity, 2 (Rai & Moin's
+    RK3-CN) and 1: measured 2.00 and 1.98, 0.93 and 0.98; asserted within 0.2 (RK3) and 0.15
+    (Euler's first halving is still 0.93), so the implicit part converges to the same discrete
+    operator as the explicit one."""
+    kwargs = dict(omega=50.0, cfl_number=1.7, viscosity_scale=20.0, device=device)
+    _, reference, _ = run_box_flow(16, scheme="rk3", dt=0.0006, steps=80, **kwargs)
+    reference = [c.numpy().astype(np.float64) for c in reference.velocity.components]
+    for scheme, order, tolerance in (("rk3", 2.0, 0.2), ("euler", 1.0, 0.15)):
+        distances = []
+        for dt in (0.024, 0.012, 0.006):
+            _, state, _ = run_box_flow(16, scheme=scheme, dt=dt, steps=int(round(0.048 / dt)),
+                                       viscosity_scheme="crank_nicolson", **kwargs)
+            distances.append(max(np.abs(c.numpy() - r).max() for c, r in zip(state.velocity.components, reference)))
+        rates = [math.log2(distances[i] / distances[i + 1]) for i in range(2)]
+        assert all(abs(rate - order) <= tolerance for rate in rates), (scheme, distances, rates)
 
 
 def test_rotating_end_plate_reaches_steady_lubrication_flow(device):

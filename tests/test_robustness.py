@@ -148,6 +148,27 @@ def test_fluid_step_past_the_limits_is_lowered_when_the_scene_allows(tmp_path, c
         assert f.attrs["status"] == "complete" and f["scene"].attrs["fluid_dt"] == pytest.approx(2.5e-3, rel=1e-6)
 
 
+def test_crank_nicolson_viscosity_drops_the_viscous_limit_from_the_plan(tmp_path):
+    """test_liquid_tiny at nu = 3e-4 m^2/s with RK3: the explicit viscous limit (2.513 h^2 / (12 nu)
+    = 1.57 ms at h = 1.5 mm) and the combined diamond bind the plan; with viscosity_scheme =
+    "crank_nicolson" only RK3's advection limit sqrt(3) h / S is left, so a step of 3 ms is planned
+    as asked."""
+    edits = [("kinematic_viscosity", "kinematic_viscosity = 3.0e-4\ntime_scheme = \"rk3\"\ncfl_number = 1.7"),
+             ("time_step", "time_step = 3.0e-3")]
+    explicit = load_config(edited(tmp_path, "test_liquid_tiny", edits))
+    limits = liquid_step_limits(explicit, fluid_grid_for(explicit))
+    h = fluid_grid_for(explicit).spacing
+    assert limits["explicit viscous"][0] == pytest.approx(2.5127453266183286 * h * h / (12.0 * 3.0e-4), rel=1e-9)
+    with pytest.raises(ConfigError, match="above the"):
+        plan_run(explicit)
+    implicit = load_config(edited(tmp_path, "test_liquid_tiny", edits + [("[liquid]", "viscosity_scheme = \"crank_nicolson\"")]))
+    limits = liquid_step_limits(implicit, fluid_grid_for(implicit))
+    assert set(limits) == {"CFL", "RK3 advection"}
+    speed_sum = abs(implicit.drum.angular_velocity) * 0.5 * h * (fluid_grid_for(implicit).shape[0] + fluid_grid_for(implicit).shape[1])
+    assert limits["RK3 advection"][0] == pytest.approx(np.sqrt(3.0) * h / speed_sum, rel=1e-6)
+    assert plan_run(implicit).fluid_dt <= 3.0e-3
+
+
 def test_runaway_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys, monkeypatch, device):
     """test_tiny with [run] speed_limit = 2 m/s (its flow stays under 0.3 m/s) and a checkpoint
     every snapshot; right after slot 3 (t = 0.06 s) is recorded, the highest sphere is kicked

@@ -228,6 +228,18 @@ class LiquidConfig:
                                  "sqrt(3); coupling = \"direct\" only)")
     cfl_number: float = param(0.5, gt=0.0, le=1.732, doc="C of the CFL limit dt <= C h / (|u| + |v| + |w|): a bound on "
                                                          "the Courant number (RK3's stability needs C <= sqrt(3))")
+    viscosity_scheme: str = param("explicit", choices=("explicit", "crank_nicolson"),
+                                  doc="the viscous term explicit in every stage, or its Laplacian part "
+                                      "div(mu grad u) Crank-Nicolson over each stage (time_scheme \"euler\" or "
+                                      "\"rk3\"): no viscous limit on the step, RK3 then stable to a Courant number "
+                                      "of sqrt(3) at any viscosity (docs/METHOD.md sec. 3)")
+    viscous_tolerance: float = param(1.0e-4, gt=0.0, lt=1.0,
+                                     doc="viscosity_scheme = \"crank_nicolson\": the Jacobi error left, as a share "
+                                         "of the implicit correction (max norm; the sweep count follows from the "
+                                         "iteration's contraction bound, set on the device each stage)")
+    viscous_max_sweeps: int = param(200, ge=1, le=100_000,
+                                    doc="viscosity_scheme = \"crank_nicolson\": Jacobi sweeps per solve at most; "
+                                        "a solve stopped there is counted in the run file")
     pressure_method: str = param("multigrid", choices=("multigrid", "jacobi"), doc="CG preconditioner")
     pressure_tolerance: float = param(1.0e-6, gt=0.0, lt=1.0, doc="relative residual of the pressure solve")
     pressure_stage_tolerance: float | None = param(None, gt=0.0, lt=1.0,
@@ -526,6 +538,9 @@ def _check_scene(cfg: Config) -> None:
     if cfg.liquid is not None and cfg.liquid.step_control == "live" and cfg.liquid.time_scheme == "ab2":
         raise ConfigError("[liquid] step_control = \"live\": needs time_scheme = \"euler\" or \"rk3\" (AB2's "
                           "extrapolation assumes equal steps)")
+    if cfg.liquid is not None and cfg.liquid.viscosity_scheme == "crank_nicolson" and cfg.liquid.time_scheme == "ab2":
+        raise ConfigError("[liquid] viscosity_scheme = \"crank_nicolson\": needs time_scheme = \"euler\" or \"rk3\" "
+                          "(AB2 with implicit viscosity still needs a Courant limit, not derived here)")
     if cfg.liquid is not None and cfg.liquid.pressure_stage_tolerance is not None and cfg.liquid.time_scheme != "rk3":
         raise ConfigError(f"[liquid] pressure_stage_tolerance = {cfg.liquid.pressure_stage_tolerance!r}: needs "
                           f"time_scheme = \"rk3\" (\"{cfg.liquid.time_scheme}\" has one stage per step)")

@@ -7,6 +7,8 @@ Pieces, in the order a coupled stepper uses them for one fluid step n -> n+1:
     solver.check_stability(state=state, dt=dt)       # (c) CFL / viscous / central-advection limits of u^n
     # the coupler writes rho^{n+1}, mu^{n+1} into state_next.density / .viscosity
     solver.advance_momentum(state_in=state, state_out=state_next, dt=dt, force=forcing)   # (a) u~
+    # a coupler forces u~ here (the immersed boundary)
+    solver.viscous_correction(state_in=state, state_out=state_next, dt=dt)                # (a') Crank-Nicolson
     solver.project(state_in=state, state_out=state_next, dt=dt)                            # (b) u^{n+1}, p^{n+1}
     state, state_next = state_next, state
 
@@ -43,6 +45,7 @@ __all__ = [
 ]
 
 TIME_SCHEMES = ("euler", "ab2", "rk3")
+VISCOSITY_SCHEMES = ("explicit", "crank_nicolson")
 MAX_CFL_NUMBER = math.sqrt(3.0)  # RK3's imaginary extent; past it no explicit scheme here is stable
 
 
@@ -96,11 +99,29 @@ class FluidModel:
     cfl_number: float = liquid_default("cfl_number")
     """C in the limit dt <= C h / max(|u| + |v| + |w|): a bound on the Courant number, up to
     sqrt(3) (RK3's stability limit without viscosity)."""
+    viscosity_scheme: str = liquid_default("viscosity_scheme")
+    """"explicit": the viscous term in the scheme's explicit stages; "crank_nicolson": its Laplacian
+    part div(mu grad u) implicit over each stage (euler or rk3), which lifts the viscous limit
+    (kernels/grid.py, Crank-Nicolson viscosity)."""
+    viscous_tolerance: float = liquid_default("viscous_tolerance")
+    """Crank-Nicolson: the Jacobi error allowed, as a share of the correction (max norm, from the
+    iteration's contraction bound)."""
+    viscous_max_sweeps: int = liquid_default("viscous_max_sweeps")
+    """Crank-Nicolson: at most this many Jacobi sweeps per solve (a solve stopped there is counted)."""
     pressure: PressureOptions = PressureOptions()
 
     def __post_init__(self):
         if self.time_scheme not in TIME_SCHEMES:
             raise ValueError(f"FluidModel.time_scheme must be one of {TIME_SCHEMES}, got {self.time_scheme!r}")
+        if self.viscosity_scheme not in VISCOSITY_SCHEMES:
+            raise ValueError(f"FluidModel.viscosity_scheme must be one of {VISCOSITY_SCHEMES}, got {self.viscosity_scheme!r}")
+        if self.viscosity_scheme == "crank_nicolson" and self.time_scheme == "ab2":
+            raise ValueError("FluidModel.viscosity_scheme = 'crank_nicolson' needs time_scheme 'euler' or 'rk3' "
+                             "(AB2 with implicit viscosity has no CFL-free limit derived here)")
+        if not 0.0 < self.viscous_tolerance < 1.0:
+            raise ValueError(f"FluidModel.viscous_tolerance must be in (0, 1), got {self.viscous_tolerance}")
+        if self.viscous_max_sweeps < 1:
+            raise ValueError(f"FluidModel.viscous_max_sweeps must be at least 1, got {self.viscous_max_sweeps}")
         if not 0.0 < self.cfl_number <= MAX_CFL_NUMBER:
             raise ValueError(f"FluidModel.cfl_number must be in (0, {MAX_CFL_NUMBER:.4g}], got {self.cfl_number}")
         if len(self.gravity) != 3:
@@ -207,6 +228,16 @@ class FluidSolver:
         self._extrema = wp.zeros(gk.EXTREMA_COUNT, dtype=wp.float32, device=self.device)
         wp.launch(gk.init_extrema, dim=1, inputs=[self._extrema], device=self.device)
         self._limits = wp.zeros(gk.LIMITS_COUNT, dtype=wp.float32, device=self.device)
+        self.viscosity_implicit = model.viscosity_scheme == "crank_nicolson"
+        self.viscous_counters = wp.zeros(gk.VISCOUS_COUNTERS, dtype=wp.int32, device=self.device)
+        """Crank-Nicolson: [last solve's Jacobi sweeps, solves stopped at the sweep cap (sticky)]."""
+        if self.viscosity_implicit:
+            grid, dev = model.grid, self.device
+            self._viscous_rhs = FaceField.zeros(grid, device=dev)
+            self._viscous_delta = (FaceField.zeros(grid, device=dev), FaceField.zeros(grid, device=dev))
+            self._viscous_extrema = wp.zeros(gk.VISCOUS_EXTREMA_COUNT, dtype=wp.float32, device=dev)
+            wp.launch(gk.init_viscous_extrema, dim=1, inputs=[self._viscous_extrema], device=dev)
+            self._viscous_pairs_left = wp.zeros(1, dtype=wp.int32, device=dev)
 
     # -- states --
 
@@ -259,6 +290,7 @@ class FluidSolver:
                     float(stage.current),
                     float(stage.previous),
                     float(stage.span),
+                    int(self.viscosity_implicit),
                     u,
                     v,
                     w,
@@ -278,6 +310,43 @@ class FluidSolver:
             )
         if stores:
             wp.launch(gk.mark_tendency, dim=1, inputs=[state_out.has_tendency], device=self.device)
+
+    def viscous_correction(self, *, state_in: FluidState, state_out: FluidState, dt: float, stage: Stage | None = None) -> None:
+        """Crank-Nicolson viscosity (nothing for "explicit"): make the predictor u~ in
+        state_out.velocity (advance_momentum's, with any forcing already added) Crank-Nicolson in
+        the viscous term's Laplacian part over the stage: solve (rho^{k+1} - beta L) delta =
+        beta L (u~ - u^k), beta = span dt / 2, by Jacobi and add delta (kernels/grid.py). The
+        forcing comes first so that the implicit half of the stress sees the forced surfaces
+        (Uhlmann 2005). The sweep count is set on the device from mu_max / rho_min. Project after."""
+        if not self.viscosity_implicit:
+            return
+        stage = self.stages[0] if stage is None else stage
+        beta = 0.5 * stage.span * dt
+        grid, dev = self.model.grid, self.device
+        n, h = wp.vec3i(*grid.shape), float(grid.spacing)
+        mu, rho = state_out.viscosity, state_out.density
+        launch_tiled(gk.viscous_extrema, grid.cell_count, [grid.cell_count, mu.flatten(), rho.flatten(), self._viscous_extrema], dev)
+        wp.launch(gk.viscous_sweep_count, dim=1, device=dev,
+                  inputs=[h, float(beta), float(self.model.viscous_tolerance), int(self.model.viscous_max_sweeps),
+                          self._viscous_extrema, self._viscous_pairs_left, self.viscous_counters])
+        first, second = self._viscous_delta
+        for axis in range(3):
+            wp.launch(gk.viscous_correction_start[axis], dim=grid.face_shape(axis), device=dev,
+                      inputs=[n, h, float(beta), mu, rho, state_out.velocity.components[axis], state_in.velocity.components[axis],
+                              self._viscous_rhs.components[axis], first.components[axis]])
+
+        def sweep_pair():
+            for source, target in ((first, second), (second, first)):
+                for axis in range(3):
+                    wp.launch(gk.viscous_correction_sweep[axis], dim=grid.face_shape(axis), device=dev,
+                              inputs=[n, h, float(beta), mu, rho, self._viscous_rhs.components[axis],
+                                      source.components[axis], target.components[axis]])
+            wp.launch(gk.count_down, dim=1, inputs=[self._viscous_pairs_left], device=dev)
+
+        wp.capture_while(self._viscous_pairs_left, sweep_pair)
+        for axis in range(3):
+            wp.launch(gk.add_field, dim=grid.face_shape(axis), inputs=[state_out.velocity.components[axis], first.components[axis]],
+                      device=dev)
 
     # -- (b) projection --
 
@@ -326,7 +395,8 @@ class FluidSolver:
         wp.launch(
             gk.stability_limits,
             dim=1,
-            inputs=[float(grid.spacing), float(dt), float(self.model.cfl_number), self._scheme, self._extrema, self._limits],
+            inputs=[float(grid.spacing), float(dt), float(self.model.cfl_number), self._scheme, int(self.viscosity_implicit),
+                    self._extrema, self._limits],
             device=self.device,
         )
 
@@ -358,8 +428,11 @@ class FluidSolver:
     def record_arrays(self) -> dict:
         """name -> device array of what the solver carries from step to step outside the FluidState
         (checkpoints): the pressure solver's counters and scalars, the sticky stability record."""
-        return {"pressure_counters": self.pressure._counters, "pressure_scalars": self.pressure._scalars,
-                "stability_record": self._limits}
+        arrays = {"pressure_counters": self.pressure._counters, "pressure_scalars": self.pressure._scalars,
+                  "stability_record": self._limits}
+        if self.viscosity_implicit:
+            arrays["viscous_counters"] = self.viscous_counters
+        return arrays
 
     # -- convenience --
 
@@ -376,6 +449,7 @@ class FluidSolver:
         for stage, start in zip(self.stages, stage_starts(self.stages)):
             stage_force = force(start) if callable(force) else force
             self.advance_momentum(state_in=current, state_out=following, dt=dt, force=stage_force, stage=stage)
+            self.viscous_correction(state_in=current, state_out=following, dt=dt, stage=stage)
             self.project(state_in=current, state_out=following, dt=stage.span * dt)
             current, following = following, current
 

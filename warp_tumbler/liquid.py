@@ -94,6 +94,7 @@ class LiquidStepper(LiquidReadout, Stepper):
         self.prescribed, self.prescribed_velocity = liquid.prescribed, liquid.prescribed_velocity
         self.prescribed_count = liquid.prescribed_count
         self.unconverged_said = 0  # capped pressure solves already said (check_limits)
+        self.viscous_capped_said = 0  # capped Crank-Nicolson solves already said
         self.prescribed_angular_velocity = wp.zeros(model.particle_count, dtype=wp.vec3, device=self.device)
         self._start_prescribed()
         self.record_forcing = self.prescribed_count > 0 if record_forcing is None else bool(record_forcing)
@@ -267,6 +268,7 @@ class LiquidStepper(LiquidReadout, Stepper):
             self.force_to_surfaces(following)  # P2 and B on u~
         else:
             self.force_to_drum(following)  # B, on u~
+        self.solver.viscous_correction(state_in=current, state_out=following, dt=dt, stage=stage)  # F1': Crank-Nicolson
         self.solver.project(state_in=current, state_out=following, dt=stage.span * dt, last_stage=last)  # F2
         if self.direct:
             self.move_spheres(following)  # P3: Newton-Euler
@@ -504,6 +506,7 @@ class LiquidStepper(LiquidReadout, Stepper):
         if retimed:  # an AB2 history belongs to the old step: the first step is forward Euler
             self.fluid.has_tendency.zero_()
         self.unconverged_said = self.pressure_stats().unconverged_solves  # counted (and said) by the earlier run
+        self.viscous_capped_said = int(self.solver.viscous_counters.numpy()[1])
 
 
 def substep_multiple(time_scheme: str) -> int:

@@ -74,8 +74,9 @@ class LiquidReadout:
         pressure solver's scalars and counters (the last solve's statistics). Copied on the stream;
         read with fluid.StabilityReport.from_host / PressureSolveStats.from_host."""
         record = self.solver.record_arrays()
+        recorded = ("pressure_scalars", "pressure_counters") + (("viscous_counters",) if self.implicit_viscosity else ())
         return ({"stability_record": record["stability_record"]},
-                {"midplane": self.midplane, **{name: record[name] for name in ("pressure_scalars", "pressure_counters")}})
+                {"midplane": self.midplane, **{name: record[name] for name in recorded}})
 
     def enqueue_recorded_readout(self):
         self.enqueue_midplane_velocity()
@@ -93,9 +94,17 @@ class LiquidReadout:
         from warp_tumbler.pressure_solver import PressureSolveStats
 
         stats = PressureSolveStats.from_host(readout["pressure_scalars"], readout["pressure_counters"])
-        return dict(liquid_velocity_midplane=readout["midplane"], pressure_iterations=stats.iterations,
-                    pressure_residual=stats.relative_residual, pressure_unconverged_solves=stats.unconverged_solves,
-                    fluid_worst_step_ratio=StabilityReport.from_host(readout["stability_record"]).worst_ratio)
+        values = dict(liquid_velocity_midplane=readout["midplane"], pressure_iterations=stats.iterations,
+                      pressure_residual=stats.relative_residual, pressure_unconverged_solves=stats.unconverged_solves,
+                      fluid_worst_step_ratio=StabilityReport.from_host(readout["stability_record"]).worst_ratio)
+        if self.implicit_viscosity:
+            sweeps, capped = (int(c) for c in readout["viscous_counters"])
+            values.update(viscous_sweeps=sweeps, viscous_capped_solves=capped)
+        return values
+
+    @property
+    def implicit_viscosity(self) -> bool:
+        return self.solver.viscosity_implicit
 
     def metadata(self) -> dict:
         g = self.grid
@@ -119,6 +128,8 @@ class LiquidReadout:
 
         if "pressure_counters" in readout:
             self._check_pressure_solves(during, readout)
+        if "viscous_counters" in readout:
+            self._check_viscous_solves(during, readout)
         if not StabilityReport.from_host(readout["stability_record"]).violations:
             return
         try:
@@ -155,6 +166,19 @@ class LiquidReadout:
             raise SimulationError(message + "; raise pressure_max_iterations or lower the fluid step "
                                   "([liquid] pressure_unconverged = \"stop\")")
         print("warning: " + message, file=sys.stderr, flush=True)
+
+    def _check_viscous_solves(self, during: str, readout: dict):
+        """Crank-Nicolson solves stopped at [liquid] viscous_max_sweeps since the last check: said on
+        stderr (the run file keeps the sticky count per snapshot)."""
+        capped = int(readout["viscous_counters"][1])
+        new = capped - self.viscous_capped_said
+        if new <= 0:
+            return
+        self.viscous_capped_said = capped
+        model = self.solver.model
+        print(f"warning: {new} Crank-Nicolson viscous solve(s) stopped at [liquid] viscous_max_sweeps = "
+              f"{model.viscous_max_sweeps} before viscous_tolerance = {model.viscous_tolerance:g} while {during} "
+              f"({capped} in all): raise viscous_max_sweeps or shorten the fluid step", file=sys.stderr, flush=True)
 
     def _locate_nonfinite_liquid(self) -> str:
         grid = self.grid

@@ -42,12 +42,13 @@ MEMBER_STATUS_BYTES = 400
 
 
 def snapshot_fields(particle_count: int, *, liquid_midplane: tuple | None = None, live_step: bool = False,
-                    member_count: int | None = None) -> dict:
+                    member_count: int | None = None, implicit_viscosity: bool = False) -> dict:
     """name -> (per-snapshot shape, dtype[, attrs]) of the growing /snapshots datasets.
 
     liquid_midplane: (ny, nx, origin (3,) [m], spacing [m]) of a liquid scene's mid-plane, None
     when dry; live_step: [liquid] step_control = "live" (the step and its rejections are kept);
-    member_count: an ensemble's M (drum angle, contact count and largest overlap per member)."""
+    member_count: an ensemble's M (drum angle, contact count and largest overlap per member);
+    implicit_viscosity: [liquid] viscosity_scheme = "crank_nicolson" (its Jacobi sweeps and capped solves)."""
     n = particle_count
     each = () if member_count is None else (member_count,)
     fields = {"time": ((), "f8"), "drum_angle": (each, "f8"), "wall_time": ((), "f8"),
@@ -60,6 +61,9 @@ def snapshot_fields(particle_count: int, *, liquid_midplane: tuple | None = None
         fields["pressure_residual"] = ((), "f4")
         fields["fluid_worst_step_ratio"] = ((), "f4")
         fields["pressure_unconverged_solves"] = ((), "i4")
+        if implicit_viscosity:
+            fields["viscous_sweeps"] = ((), "i4")
+            fields["viscous_capped_solves"] = ((), "i4")
     if live_step:
         fields["fluid_time_step"] = ((), "f8")
         fields["fluid_step_rejections"] = ((), "i4")

@@ -79,14 +79,19 @@ def liquid_step_limits(cfg: Config, grid) -> dict[str, tuple[float, str]]:
         viscous, formula = rho_min * h * h / (6.0 * mu), "rho_min h^2 / (6 mu)"
     else:
         viscous, formula = extent * rho_min * h * h / (12.0 * mu), f"{extent:.4g} rho_min h^2 / (12 mu) ({liquid.time_scheme})"
-    limits = {"explicit viscous": (viscous, f"{formula} at h = {h:.4g} m")}
+    implicit = liquid.viscosity_scheme == "crank_nicolson"  # no viscous limit (kernels/grid.py stability_limits)
+    limits = {} if implicit else {"explicit viscous": (viscous, f"{formula} at h = {h:.4g} m")}
     omega = abs(cfg.drum.angular_velocity)
     if omega > 0.0:
         half_x, half_y = 0.5 * grid.shape[0] * h, 0.5 * grid.shape[1] * h
         speed_sum = omega * (half_x + half_y)  # |u| + |v| of rigid rotation at the box's corners
         limits["CFL"] = (liquid.cfl_number * h / speed_sum,
                          f"C h / (|u| + |v| + |w|) at the drum's rotation ({speed_sum:.3g} m/s at the grid's corners)")
-        if liquid.time_scheme == "rk3":
+        if liquid.time_scheme == "rk3" and implicit:
+            limits["RK3 advection"] = (gk.IMAGINARY_EXTENT_RK3 * h / speed_sum,
+                                       f"sqrt(3) h / S at the drum's rotation (S = {speed_sum:.3g} m/s; "
+                                       "viscosity Crank-Nicolson)")
+        elif liquid.time_scheme == "rk3":
             limits["RK3 advection-viscous"] = (
                 1.0 / (speed_sum / (gk.IMAGINARY_EXTENT_RK3 * h) + 1.0 / viscous),
                 f"1 / (S / (sqrt(3) h) + 12 nu / (2.513 h^2)) at the drum's rotation (S = {speed_sum:.3g} m/s)")
@@ -101,7 +106,10 @@ def _liquid_time_step(cfg: Config, grid) -> tuple[float, tuple]:
     """The fluid step to plan with [s] and a note if it was lowered; refuses a step above a limit
     unless [liquid] adapt_time_step."""
     requested = cfg.liquid.time_step
-    name, (limit, how) = min(liquid_step_limits(cfg, grid).items(), key=lambda item: item[1][0])
+    limits = liquid_step_limits(cfg, grid)
+    if not limits:  # implicit viscosity in a drum at rest: only the device's check on the flow
+        return requested, ()
+    name, (limit, how) = min(limits.items(), key=lambda item: item[1][0])
     if requested <= limit:
         return requested, ()
     if not cfg.liquid.adapt_time_step:

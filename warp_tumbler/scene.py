@@ -54,7 +54,8 @@ def fluid_model(cfg: Config, grid: FluidGrid | None = None) -> FluidModel:
     liquid = cfg.liquid
     return FluidModel(grid=grid or fluid_grid_for(cfg), gravity=tuple(cfg.scene.gravity),
                       time_scheme=liquid.time_scheme, cfl_number=liquid.cfl_number,
-                      pressure=pressure_options(liquid))
+                      viscosity_scheme=liquid.viscosity_scheme, viscous_tolerance=liquid.viscous_tolerance,
+                      viscous_max_sweeps=liquid.viscous_max_sweeps, pressure=pressure_options(liquid))
 
 
 @dataclass(frozen=True, kw_only=True)

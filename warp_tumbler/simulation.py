@@ -456,7 +456,8 @@ class Simulation:
 
         return snapshot_fields(self.model.particle_count, liquid_midplane=self.stepper.midplane_geometry(),
                                live_step=self.step_control is not None,
-                               member_count=self.member_count if self.ensemble is not None else None)
+                               member_count=self.member_count if self.ensemble is not None else None,
+                               implicit_viscosity=self.stepper.implicit_viscosity)
 
     def is_checkpoint_slot(self, k: int) -> bool:
         return k == self.plan.last_snapshot or (k > 0 and k % self.plan.checkpoint_every == 0)

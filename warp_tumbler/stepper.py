@@ -103,6 +103,8 @@ class Stepper(GraphStepper):
     dem: DEMStepper
     unstable_step_advice = ""
     """What the message of a non-finite state adds to the DEM's advice."""
+    implicit_viscosity = False
+    """The liquid's viscous term Crank-Nicolson (its solves' counters are snapshot fields)."""
 
     def readout_arrays(self) -> tuple[dict, dict]:
         """(every slot, recorded slots only): name -> device array a slot copies to the host,
