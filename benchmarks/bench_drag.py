@@ -40,7 +40,7 @@ def step_label(case: TowedSphere) -> str:
         label = f"step {case.step_safety:g} of the limit"
     else:
         label = f"nu dt/h^2 {case.viscous_number:g} (cap {case.step_safety:g} of the limit)"
-    return (f"{label}, {case.time_scheme}, {case.coupling} coupling, {case.marker_passes or 'default'} marker pass(es), retraction "
+    return (f"{label}, {case.time_scheme}, {case.viscosity_scheme} viscosity, {case.coupling} coupling, {case.marker_passes or 'default'} marker pass(es), retraction "
             f"{'default' if case.marker_retraction is None else f'{case.marker_retraction:g} h'}, "
             f"body retraction {case.body_retraction:g} h")
 
@@ -98,7 +98,7 @@ def run_case(case: TowedSphere, device: str) -> dict:
         "bench": "drag", "device": f"{device} ({wp.get_device(device).name})",
         "reynolds": reynolds, "cells_per_diameter": case.cells_per_diameter, "tube_ratio": case.tube_ratio,
         "coupling": case.coupling, "marker_retraction": case.marker_retraction, "marker_passes": case.marker_passes,
-        "time_scheme": case.time_scheme, "step_safety": case.step_safety,
+        "time_scheme": case.time_scheme, "viscosity_scheme": case.viscosity_scheme, "step_safety": case.step_safety,
         "body_retraction": case.body_retraction,
         "requested_viscous_number": case.viscous_number,
         "grid": list(stepper.grid.shape), "cells": cells, "fluid_dt_d_over_U": sim.plan.fluid_dt * case.speed / case.diameter,
@@ -141,6 +141,8 @@ def main(argv=None):
                    help="[liquid] marker_forcing_passes, multi-direct forcing (several: a sweep)")
     p.add_argument("--time-scheme", nargs="+", default=["euler"], choices=["euler", "rk3"],
                    help="[liquid] time_scheme (several: a sweep); rk3 runs at cfl_number 1.7 within its own region")
+    p.add_argument("--viscosity-scheme", nargs="+", default=["explicit"], choices=["explicit", "crank_nicolson"],
+                   help="[liquid] viscosity_scheme (several: a sweep); crank_nicolson lifts the viscous limit")
     p.add_argument("--max-wall", type=float, default=None, help="skip cases that would end past this many s")
     p.add_argument("--device", default=None)
     p.add_argument("--out", default=None)
@@ -150,8 +152,8 @@ def main(argv=None):
     cases = [TowedSphere(reynolds=re, cells_per_diameter=n, tube_ratio=args.tube_ratio, travel=args.travel,
                          window=args.window, front_gap=args.tube_ratio, step_safety=safety,
                          viscous_number=r, marker_retraction=retraction, marker_passes=passes, body_retraction=body,
-                         coupling=coupling, time_scheme=scheme)
-             for scheme in args.time_scheme for coupling in args.coupling for n in args.cells_per_diameter for re in args.reynolds for safety in args.step_safety
+                         coupling=coupling, time_scheme=scheme, viscosity_scheme=viscosity)
+             for scheme in args.time_scheme for viscosity in args.viscosity_scheme for coupling in args.coupling for n in args.cells_per_diameter for re in args.reynolds for safety in args.step_safety
              for r in args.viscous_number for retraction in args.marker_retraction for passes in args.marker_passes
              for body in args.body_retraction]
     costs = {c: case_cost(c) for c in cases}

@@ -108,6 +108,8 @@ class TowedSphere:
     """[liquid] coupling."""
     time_scheme: str = "euler"
     """[liquid] time_scheme; "rk3" runs at cfl_number RK3_CFL and its step obeys RK3's own region."""
+    viscosity_scheme: str = "explicit"
+    """[liquid] viscosity_scheme; "crank_nicolson" drops the viscous limit from the step rule."""
     marker_retraction: float | None = None
     """[liquid] marker_retraction [cells] (None: the coupling's default)."""
     marker_passes: int | None = None
@@ -146,12 +148,14 @@ class TowedSphere:
         u = peak_speed_ratio U; with viscous_number, nu dt / h^2 = viscous_number below that cap."""
         h, nu = self.spacing, self.viscosity / self.fluid_density
         peak = self.peak_speed_ratio * self.speed
-        if self.time_scheme == "rk3":  # advection and viscosity together (kernels/grid.py stability_limits)
+        implicit = self.viscosity_scheme == "crank_nicolson"  # no viscous limit (kernels/grid.py stability_limits)
+        if self.time_scheme == "rk3":  # advection and viscosity together
             from warp_tumbler.kernels.grid import REAL_EXTENT_RK3
 
-            stable = self.step_safety / (peak / (RK3_CFL * h) + 12.0 * nu / (REAL_EXTENT_RK3 * h * h))
+            viscous_rate = 0.0 if implicit else 12.0 * nu / (REAL_EXTENT_RK3 * h * h)
+            stable = self.step_safety / (peak / (RK3_CFL * h) + viscous_rate)
         else:
-            stable = self.step_safety * min(h * h / (6.0 * nu), 2.0 * nu / peak**2, 0.5 * h / peak)
+            stable = self.step_safety * min(math.inf if implicit else h * h / (6.0 * nu), 2.0 * nu / peak**2, 0.5 * h / peak)
         return stable if self.viscous_number is None else min(stable, self.viscous_number * h * h / nu)
 
     @property
@@ -178,6 +182,7 @@ class TowedSphere:
                        "cells_per_diameter": self.cells_per_diameter, "margin_cells": 2, "time_step": dt,
                        "coupling": self.coupling, "body_retraction": self.body_retraction,
                        "time_scheme": self.time_scheme, **({"cfl_number": RK3_CFL} if self.time_scheme == "rk3" else {}),
+                       "viscosity_scheme": self.viscosity_scheme,
                        **({} if self.marker_retraction is None else {"marker_retraction": self.marker_retraction}),
                        **({} if self.marker_passes is None else {"marker_forcing_passes": self.marker_passes})},
             "run": {"duration": self.duration},

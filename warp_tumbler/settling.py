@@ -25,12 +25,15 @@ class TenCateCase:
     [m/s], the terminal speed their 15 mm nylon sphere (1120 kg/m^3) would reach in an unbounded
     liquid, as their table gives it (Abraham's drag law reproduces it: abraham_terminal_speed). Their
     Re and St are formed with u_inf. It is a drag law's number, not a peak measured in their box (side
-    6.7 d); how the measured peaks compare with it is open (docs/COUPLING.md)."""
+    6.7 d): measured_peak_speed is that, where a digitisation of their measured curve is at hand
+    (docs/COUPLING.md)."""
 
     name: str
     fluid_density: float
     viscosity: float
     terminal_speed: float
+    measured_peak_speed: float | None = None
+    """The peak of their measured settling speed in the box [m/s], digitised (None: not at hand)."""
 
     @property
     def reynolds(self) -> float:
@@ -39,11 +42,14 @@ class TenCateCase:
 
 TEN_CATE_DIAMETER = 0.015
 TEN_CATE_PARTICLE_DENSITY = 1120.0
+# measured peaks: E1 from SedFoam's digitisation of their Fig. 5b (tutorialsDyM/Py/DATA/
+# tenCate2002velocityRe1.5.csv, its largest point); E4 from Lethe's (examples/sharp-immersed-boundary/
+# sedimentation-1-particle/ten-cate-E4.dat, 12.315 cm/s at 0.87-0.96 s, digitised to 0.02 cm/s)
 TEN_CATE_CASES = {c.name: c for c in (
-    TenCateCase("E1", 970.0, 0.373, 0.038),
+    TenCateCase("E1", 970.0, 0.373, 0.038, measured_peak_speed=0.03828),
     TenCateCase("E2", 965.0, 0.212, 0.060),
     TenCateCase("E3", 962.0, 0.113, 0.091),
-    TenCateCase("E4", 960.0, 0.058, 0.128),
+    TenCateCase("E4", 960.0, 0.058, 0.128, measured_peak_speed=0.12315),
 )}
 
 
@@ -96,7 +102,7 @@ def settle_in_container(case: TenCateCase, *, device: str, cells_per_diameter: f
                         particle_density: float = TEN_CATE_PARTICLE_DENSITY) -> dict:
     """Release from rest on the axis, RELEASE_HEIGHT (scaled) above the bottom; returns the speed
     series and its peak beside ten Cate's u_inf (for the unscaled case): peak_over_terminal is
-    peak / u_inf (TenCateCase)."""
+    peak / u_inf, peak_over_measured peak / their measured peak where it is at hand (TenCateCase)."""
     from warp_tumbler.simulation import Simulation
 
     cfg = settling_container_scene(case, cells_per_diameter=cells_per_diameter, viscous_number=viscous_number,
@@ -121,4 +127,5 @@ def settle_in_container(case: TenCateCase, *, device: str, cells_per_diameter: f
             "fluid_dt": sim.plan.fluid_dt, "viscous_number": nu * sim.plan.fluid_dt / grid.spacing**2,
             "simulated_s": times[-1], "wall_s": wall, "time": times, "speed": speeds, "peak_speed": peak,
             "peak_time": times[int(np.argmax(speeds))], "terminal_speed": case.terminal_speed,
-            "peak_over_terminal": peak / case.terminal_speed}
+            "peak_over_terminal": peak / case.terminal_speed,
+            "peak_over_measured": None if case.measured_peak_speed is None or scale != 1.0 else peak / case.measured_peak_speed}
