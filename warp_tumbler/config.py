@@ -232,7 +232,8 @@ class LiquidConfig:
                                   doc="the viscous term explicit in every stage, or its Laplacian part "
                                       "div(mu grad u) Crank-Nicolson over each stage (time_scheme \"euler\" or "
                                       "\"rk3\"): no viscous limit on the step, RK3 then stable to a Courant number "
-                                      "of sqrt(3) at any viscosity (docs/METHOD.md sec. 3)")
+                                      "of sqrt(3) at any viscosity; with direct forcing each stage ends with one "
+                                      "more marker pass (docs/METHOD.md sec. 3)")
     viscous_tolerance: float = param(1.0e-4, gt=0.0, lt=1.0,
                                      doc="viscosity_scheme = \"crank_nicolson\": the Jacobi error left, as a share "
                                          "of the implicit correction (max norm; the sweep count follows from the "
