@@ -188,7 +188,7 @@ def test_crank_nicolson_jacobi_meets_its_tolerance_and_counts_a_capped_solve(dev
         wp.copy(scratch.viscosity, state.viscosity)
         solver.advance_momentum(state_in=state, state_out=scratch, dt=dt)
         solver.viscous_correction(state_in=state, state_out=scratch, dt=dt)
-        corrections.append([d.numpy().astype(np.float64) for d in solver._viscous_delta[0].components])
+        corrections.append([d.numpy().astype(np.float64) for d in solver.viscous_delta.components])
         counters.append(solver.viscous_counters.numpy().copy())
     reference = corrections[0]
     scale = max(np.abs(c).max() for c in reference)

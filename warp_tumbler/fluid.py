@@ -425,6 +425,11 @@ class FluidSolver:
         """Start the record of the smallest limit (StabilityReport.peak_rate) anew, in stream order."""
         wp.launch(gk.reset_peak_rate, dim=1, inputs=[self._limits], device=self.device)
 
+    @property
+    def viscous_delta(self) -> FaceField:
+        """Crank-Nicolson: the implicit correction delta of the last stage [m/s] (diagnostics, tests)."""
+        return self._viscous_delta[0]
+
     def record_arrays(self) -> dict:
         """name -> device array of what the solver carries from step to step outside the FluidState
         (checkpoints): the pressure solver's counters and scalars, the sticky stability record."""
