@@ -6,7 +6,8 @@
 #            (default 1), then analyze
 #   live     the whole protocol of SCENE (default oil_5rpm) with [liquid] step_control = "live" for each scheme in
 #            LIVE (default "rk3"), the step at most LIVE_CAP (default 3.2 ms), for fill SEEDS; then the steps taken
-#            over the recorded window and analyze
+#            over the recorded window and analyze; each viscous term in VISCOSITY (default "explicit"; "explicit
+#            crank_nicolson" runs both)
 # REPORT=1 also draws each run's report (analyze --report) and brings its figures back as NAME.report.tgz.
 # There: source /tmp/devwarp/use.sh && PARTS="cost tencate" bash benchmarks/gpu_schemes.sh; results in $OUT
 set -uo pipefail
@@ -17,6 +18,7 @@ SEEDS=${SEEDS:-1}
 SCENE=${SCENE:-oil_5rpm}
 LIVE=${LIVE:-rk3}
 LIVE_CAP=${LIVE_CAP:-3.2e-3}
+VISCOSITY=${VISCOSITY:-explicit}
 mkdir -p "$OUT"
 cd "$(dirname "$0")/.."
 has() { [[ " $PARTS " == *" $1 "* ]]; }
@@ -70,12 +72,15 @@ if has oil; then
 fi
 if has live; then
   for scheme in $LIVE; do
+   for viscosity in $VISCOSITY; do
     for seed in $SEEDS; do
       name="${SCENE}_live_${scheme}_s$seed"
+      [ "$viscosity" = explicit ] || name="${SCENE}_live_${scheme}_${viscosity}_s$seed"
       scene "$SCENE" "$OUT/$name.toml" "$seed" "$LIVE_CAP" "$scheme" live
+      echo "viscosity_scheme = \"$viscosity\"" >> "$OUT/$name.toml"
       start=$(date +%s)
       timeout 560 warp-tumbler simulate "$OUT/$name.toml" --out "$OUT/$name.h5" --quiet > "$OUT/$name.txt" 2>&1
-      echo "$SCENE live $scheme seed $seed cap $LIVE_CAP: exit $? wall $(( $(date +%s) - start )) s"
+      echo "$SCENE live $scheme $viscosity viscosity seed $seed cap $LIVE_CAP: exit $? wall $(( $(date +%s) - start )) s"
       tail -n 3 "$OUT/$name.txt"
       python3 - "$OUT/$name.h5" <<'PY' | tee "$OUT/$name.steps.txt"
 import sys, h5py, numpy as np
@@ -89,5 +94,6 @@ with h5py.File(sys.argv[1], "r") as f:
 PY
       analyze "$name"
     done
+   done
   done
 fi
