@@ -131,26 +131,37 @@ def test_rk3_settling_speed_barely_moves_with_a_four_times_larger_step(device):
     assert 0.0 < speeds[0.16, "box"] / speeds[0.16, "drum"] - 1.0 < 0.05, speeds
 
 
-def test_crank_nicolson_viscosity_keeps_the_settling_speed_to_eight_times_the_step(device):
+def test_crank_nicolson_viscosity_in_the_coupling_converges_and_costs_step_consistency(device):
     """E3 at d/h = 4 with RK3 and the viscous term Crank-Nicolson ([liquid] viscosity_scheme; the
-    markers force u~, the implicit correction follows, then one more marker pass): at nu dt/h^2 =
-    0.04 the speed 0.151 s after release lies within 1.5% of explicit RK3's, and at 0.16 and 0.32,
-    where explicit RK3 cannot go past 0.2 (its diamond), it moves by less than 3% (measured -0.9%,
-    then +1.3% and +1.8%; at 0.18 s explicit RK3 moves 1.8% from 0.04 to 0.16). Without the last
-    pass the correction's slip at the markers moved it 3.8% from 0.04 to 0.16 at 0.18 s
-    (docs/COUPLING.md)."""
+    markers force u~ before the implicit correction, Uhlmann 2005): at nu dt/h^2 = 0.04 the speed
+    0.18 s after release lies within 1% of explicit RK3's (measured +0.4%: the two schemes meet as
+    dt -> 0). The fluid step moves it more than explicit RK3's 1.8% from 0.04 to 0.16 (measured
+    +3.8%: the correction leaves a slip at the markers of order nu dt/h^2 of the stage's change of
+    velocity): a regression band of 6%, which fails if that slip grows."""
     case = TEN_CATE_CASES["E3"]
     rk3 = {"time_scheme": "rk3", "cfl_number": 1.7}
-    runs = {(number, scheme): settle_in_container(case, device=device, cells_per_diameter=4.0, viscous_number=number,
-                                                  duration=READ_DURATION, liquid={**rk3, "viscosity_scheme": scheme})
-            for number, scheme in ((0.04, "explicit"), (0.04, "crank_nicolson"), (0.16, "crank_nicolson"),
-                                   (0.32, "crank_nicolson"))}
-    read = runs[0.32, "crank_nicolson"]["time"][-1]  # 0.151 s: a snapshot of every run (intervals 2, 4 and 8 x 0.0189 s)
-    speeds = {key: speed_at(r, read) for key, r in runs.items()}
+    speeds = {(number, scheme): speed_at(settle_in_container(case, device=device, cells_per_diameter=4.0,
+                                                             viscous_number=number, duration=READ_DURATION,
+                                                             liquid={**rk3, "viscosity_scheme": scheme}), 0.18)
+              for number, scheme in ((0.04, "explicit"), (0.04, "crank_nicolson"), (0.16, "crank_nicolson"))}
     assert speeds[0.04, "explicit"] > 0.3 * case.terminal_speed
-    assert abs(speeds[0.04, "crank_nicolson"] / speeds[0.04, "explicit"] - 1.0) < 0.015, speeds
-    for number in (0.16, 0.32):
-        assert abs(speeds[number, "crank_nicolson"] / speeds[0.04, "crank_nicolson"] - 1.0) < 0.03, speeds
+    assert abs(speeds[0.04, "crank_nicolson"] / speeds[0.04, "explicit"] - 1.0) < 0.01, speeds
+    assert 0.0 < speeds[0.16, "crank_nicolson"] / speeds[0.04, "crank_nicolson"] - 1.0 < 0.06, speeds
+
+
+@pytest.mark.xfail(strict=True, reason="three or more marker passes blow up in a dense bed at d/h 4 (RK3, "
+                   "test_liquid_tiny at 30 rpm, about 0.2 s in); two passes (the default) run; not traced")
+def test_three_marker_passes_stay_finite_in_a_dense_bed(tmp_path, device):
+    """test_liquid_tiny (12 spheres in a 20 mm drum at 30 rpm, d/h 4) with RK3 and
+    marker_forcing_passes = 3 for 0.3 s: the run should finish as it does with two passes."""
+    from warp_tumbler.cli import main
+    from warp_tumbler.config import builtin_scene_path
+
+    text = builtin_scene_path("test_liquid_tiny").read_text()
+    text = text.replace("[liquid]", "[liquid]\ntime_scheme = \"rk3\"\ncfl_number = 1.7\nmarker_forcing_passes = 3", 1)
+    scene = tmp_path / "three_passes.toml"
+    scene.write_text(text.replace("duration = 0.04", "duration = 0.3"))
+    assert main(["simulate", str(scene), "--device", device, "--out", str(tmp_path / "three.h5"), "--quiet"]) == 0
 
 
 def test_rk3_first_stages_solved_looser_keep_the_answer_for_fewer_iterations(device):

@@ -232,8 +232,7 @@ class LiquidConfig:
                                   doc="the viscous term explicit in every stage, or its Laplacian part "
                                       "div(mu grad u) Crank-Nicolson over each stage (time_scheme \"euler\" or "
                                       "\"rk3\"): no viscous limit on the step, RK3 then stable to a Courant number "
-                                      "of sqrt(3) at any viscosity; with direct forcing each stage ends with one "
-                                      "more marker pass (docs/METHOD.md sec. 3)")
+                                      "of sqrt(3) at any viscosity (docs/METHOD.md sec. 3)")
     viscous_tolerance: float = param(1.0e-4, gt=0.0, lt=1.0,
                                      doc="viscosity_scheme = \"crank_nicolson\": the Jacobi error left, as a share "
                                          "of the implicit correction (max norm; the sweep count follows from the "
@@ -276,7 +275,8 @@ class LiquidConfig:
                                               doc="multi-direct forcing: passes of the sphere markers per fluid step, "
                                                   "each interpolating the field the previous one left (Luo et al. "
                                                   "2007); default: 2 with coupling = \"direct\" (Breugem 2012), 1 "
-                                                  "with \"seed\"")
+                                                  "with \"seed\"; 3 or more blew up in a dense bed at d/h 4 "
+                                                  "(docs/COUPLING.md)")
     # The near-contact cure of Kempe & Froehlich (2012) and Biegert et al. (2017) as docs/VALIDATION.md
     # reads them: below ~2h (the lubrication cutoff) the grid cannot drain the film, and forcing that
     # holds the gap's liquid at the sphere's velocity over-damps the approach; while surfaces touch,

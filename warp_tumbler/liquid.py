@@ -269,8 +269,6 @@ class LiquidStepper(LiquidReadout, Stepper):
         else:
             self.force_to_drum(following)  # B, on u~
         self.solver.viscous_correction(state_in=current, state_out=following, dt=dt, stage=stage)  # F1': Crank-Nicolson
-        if self.direct and self.solver.viscosity_implicit:
-            self.marker_pass_after_viscous_correction(following)
         self.solver.project(state_in=current, state_out=following, dt=stage.span * dt, last_stage=last)  # F2
         if self.direct:
             self.move_spheres(following)  # P3: Newton-Euler
@@ -338,22 +336,10 @@ class LiquidStepper(LiquidReadout, Stepper):
             self._begin_marker_reaction()
             sets.append(self.sphere_markers)
         for _ in range(self.marker_passes):
-            self._marker_pass(fluid_state, sets)
-
-    def _marker_pass(self, fluid_state, sets):
-        """One pass of multi-direct forcing over the marker sets, the spheres' reaction added."""
-        for markers in sets:
-            self._marker_force(fluid_state, markers)
-            if markers is self.sphere_markers:
-                self._add_marker_reaction()
-
-    def marker_pass_after_viscous_correction(self, fluid_state):
-        """Direct forcing with Crank-Nicolson viscosity: one more pass of every marker set after the
-        implicit correction, which spreads the stage's change of velocity past the markers the
-        passes before it had set (docs/COUPLING.md: E3 at d/h 4 then moves 1.1% from nu dt/h^2
-        0.04 to 0.16, against 3.8% without it and 1.8% with explicit viscosity)."""
-        sets = ([self.drum_markers] if self.drum_forced else []) + ([self.sphere_markers] if self.sphere_markers is not None else [])
-        self._marker_pass(fluid_state, sets)
+            for markers in sets:
+                self._marker_force(fluid_state, markers)
+                if markers is self.sphere_markers:
+                    self._add_marker_reaction()
 
     def force_to_spheres(self, fluid_state):
         """P2 (seed): u^n inside and around every sphere to the sphere's rigid motion after its
