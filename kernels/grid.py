@@ -285,7 +285,7 @@ def make_advance_momentum(component: int):
         weight_current: float,
         weight_previous: float,
         span: float,
-        viscosity_implicit: int,
+        implicit_viscosity: int,
         u: Array3,
         v: Array3,
         w: Array3,
@@ -306,7 +306,7 @@ def make_advance_momentum(component: int):
         rho^{k+1} u~ = rho^k u^k + dt (a G^k + b G^{k-1} - c grad p^k), G including ``force``
         [N/m^3] if ``has_force``; (a, b, c) = (weight_current, weight_previous, span), the stage's
         weights (fluid.STAGES). AB2 takes (1, 0) until the state holds a G (its first step is Euler).
-        Euler stores no G; AB2 and RK3 store G^k in tendency_out. With ``viscosity_implicit`` the
+        Euler stores no G; AB2 and RK3 store G^k in tendency_out. With ``implicit_viscosity`` the
         viscous part V of G is taken at weight c from u^k and left out of the stored G (RK3; for
         Euler a = c = 1 changes nothing): the predictor viscous_correction_* starts from."""
         axis = wp.static(component)  # a compile-time constant: the branches on it fold away
@@ -325,7 +325,7 @@ def make_advance_momentum(component: int):
             # enters at the stage's span from u^k, and viscous_correction makes it the CN average
             stored = g
             viscous = float(0.0)
-            if viscosity_implicit != 0:
+            if implicit_viscosity != 0:
                 viscous = viscous_tendency(u, v, w, mu, grid, wall_omega, axis, q)
                 stored = g - viscous
             tendency_out[i, j, k] = stored
@@ -333,7 +333,7 @@ def make_advance_momentum(component: int):
                 explicit = weight_current * stored + weight_previous * tendency_prev[i, j, k]
             elif scheme == SCHEME_RK3:
                 explicit = weight_current * stored
-            if viscosity_implicit != 0:
+            if implicit_viscosity != 0:
                 explicit += span * viscous
         pressure_gradient = grad_face(pressure, axis, q, grid.spacing)
         if scheme == SCHEME_RK3:  # a stage advances span * dt of the pressure's impulse
@@ -648,7 +648,7 @@ def reset_extrema(extrema: wp.array(dtype=wp.float32)):
 
 
 @wp.kernel
-def stability_limits(h: float, dt: float, cfl: float, scheme: int, viscosity_implicit: int, extrema: wp.array(dtype=wp.float32),
+def stability_limits(h: float, dt: float, cfl: float, scheme: int, implicit_viscosity: int, extrema: wp.array(dtype=wp.float32),
                      limits: wp.array(dtype=wp.float32)):
     """One thread: the scheme's explicit limits from the extrema, the sticky worst dt/limit and the
     violation count; then resets the extrema for the next check.
@@ -658,7 +658,7 @@ def stability_limits(h: float, dt: float, cfl: float, scheme: int, viscosity_imp
     |g| <= 1, so every rectangle of eigenvalues whose corner lies on it), so its advection slot holds
     dt <= 1 / (S / (sqrt(3) h) + 12 nu / (2.513 h^2)), advection and viscosity together.
 
-    With Crank-Nicolson viscosity (``viscosity_implicit``) no viscous limit holds: RK3 keeps the
+    With Crank-Nicolson viscosity (``implicit_viscosity``) no viscous limit holds: RK3 keeps the
     imaginary extent alone, sqrt(3) h / S, and Euler dt <= 2 nu / |u|^2, whose von Neumann bound is
     the same with the viscous term implicit (tests/test_time_schemes.py)."""
     speed_sum = extrema[EXT_SPEED_SUM]
@@ -666,7 +666,7 @@ def stability_limits(h: float, dt: float, cfl: float, scheme: int, viscosity_imp
     if speed_sum > 0.0:
         dt_cfl = cfl * h / speed_sum
     dt_viscous = BIG
-    if extrema[EXT_MU_MAX] > 0.0 and viscosity_implicit == 0:
+    if extrema[EXT_MU_MAX] > 0.0 and implicit_viscosity == 0:
         if scheme == SCHEME_EULER:
             dt_viscous = extrema[EXT_RHO_MIN] * h * h / (6.0 * extrema[EXT_MU_MAX])
         elif scheme == SCHEME_AB2:

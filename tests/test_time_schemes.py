@@ -86,7 +86,7 @@ def test_schemes_without_imaginary_extent_need_viscosity(scheme):
 def test_rk3_with_crank_nicolson_viscosity_keeps_sqrt3_at_any_viscosity():
     """Advection explicit, viscosity Crank-Nicolson: every mode with |Im z| <= sqrt(3) and any
     viscous number from 0 to 1e4 keeps |g| <= 1 over 200 steps (the region of kernels/grid.py
-    stability_limits with viscosity_implicit); at zero viscosity 5% past sqrt(3) still grows."""
+    stability_limits with implicit_viscosity); at zero viscosity 5% past sqrt(3) still grows."""
     advection = 1j * np.linspace(-1.0, 1.0, 201)[:, None] * gk.IMAGINARY_EXTENT_RK3
     viscous = np.concatenate([[0.0], np.logspace(-3, 4, 200)])[None, :]
     assert march("rk3", advection, 200, viscous).max() <= 1.0 + 1e-9

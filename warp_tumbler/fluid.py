@@ -228,10 +228,10 @@ class FluidSolver:
         self._extrema = wp.zeros(gk.EXTREMA_COUNT, dtype=wp.float32, device=self.device)
         wp.launch(gk.init_extrema, dim=1, inputs=[self._extrema], device=self.device)
         self._limits = wp.zeros(gk.LIMITS_COUNT, dtype=wp.float32, device=self.device)
-        self.viscosity_implicit = model.viscosity_scheme == "crank_nicolson"
+        self.implicit_viscosity = model.viscosity_scheme == "crank_nicolson"
         self.viscous_counters = wp.zeros(gk.VISCOUS_COUNTERS, dtype=wp.int32, device=self.device)
         """Crank-Nicolson: [last solve's Jacobi sweeps, solves stopped at the sweep cap (sticky)]."""
-        if self.viscosity_implicit:
+        if self.implicit_viscosity:
             grid, dev = model.grid, self.device
             self._viscous_rhs = FaceField.zeros(grid, device=dev)
             self._viscous_delta = (FaceField.zeros(grid, device=dev), FaceField.zeros(grid, device=dev))
@@ -290,7 +290,7 @@ class FluidSolver:
                     float(stage.current),
                     float(stage.previous),
                     float(stage.span),
-                    int(self.viscosity_implicit),
+                    int(self.implicit_viscosity),
                     u,
                     v,
                     w,
@@ -318,7 +318,7 @@ class FluidSolver:
         beta L (u~ - u^k), beta = span dt / 2, by Jacobi and add delta (kernels/grid.py). The
         forcing comes first so that the implicit half of the stress sees the forced surfaces
         (Uhlmann 2005). The sweep count is set on the device from mu_max / rho_min. Project after."""
-        if not self.viscosity_implicit:
+        if not self.implicit_viscosity:
             return
         stage = self.stages[0] if stage is None else stage
         beta = 0.5 * stage.span * dt
@@ -395,7 +395,7 @@ class FluidSolver:
         wp.launch(
             gk.stability_limits,
             dim=1,
-            inputs=[float(grid.spacing), float(dt), float(self.model.cfl_number), self._scheme, int(self.viscosity_implicit),
+            inputs=[float(grid.spacing), float(dt), float(self.model.cfl_number), self._scheme, int(self.implicit_viscosity),
                     self._extrema, self._limits],
             device=self.device,
         )
@@ -435,7 +435,7 @@ class FluidSolver:
         (checkpoints): the pressure solver's counters and scalars, the sticky stability record."""
         arrays = {"pressure_counters": self.pressure._counters, "pressure_scalars": self.pressure._scalars,
                   "stability_record": self._limits}
-        if self.viscosity_implicit:
+        if self.implicit_viscosity:
             arrays["viscous_counters"] = self.viscous_counters
         return arrays
 

@@ -104,7 +104,8 @@ class LiquidReadout:
 
     @property
     def implicit_viscosity(self) -> bool:
-        return self.solver.viscosity_implicit
+        """The viscous term Crank-Nicolson ([liquid] viscosity_scheme)."""
+        return self.solver.implicit_viscosity
 
     def metadata(self) -> dict:
         g = self.grid
