@@ -149,8 +149,9 @@ def test_crank_nicolson_viscosity_in_the_coupling_converges_and_costs_step_consi
     assert 0.0 < speeds[0.16, "crank_nicolson"] / speeds[0.04, "crank_nicolson"] - 1.0 < 0.06, speeds
 
 
-@pytest.mark.xfail(strict=True, reason="three or more marker passes blow up in a dense bed at d/h 4 (RK3, "
-                   "test_liquid_tiny at 30 rpm, about 0.2 s in); two passes (the default) run; not traced")
+@pytest.mark.xfail(strict=True, reason="three or more marker passes blow up with RK3 in a dense bed at d/h 4 "
+                   "(test_liquid_tiny at 30 rpm: three passes at about 0.2 s, four at 0.04 s); two passes (the "
+                   "default) run, and so do three with Euler; not traced")
 def test_three_marker_passes_stay_finite_in_a_dense_bed(tmp_path, device):
     """test_liquid_tiny (12 spheres in a 20 mm drum at 30 rpm, d/h 4) with RK3 and
     marker_forcing_passes = 3 for 0.3 s: the run should finish as it does with two passes."""

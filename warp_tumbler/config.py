@@ -275,7 +275,7 @@ class LiquidConfig:
                                               doc="multi-direct forcing: passes of the sphere markers per fluid step, "
                                                   "each interpolating the field the previous one left (Luo et al. "
                                                   "2007); default: 2 with coupling = \"direct\" (Breugem 2012), 1 "
-                                                  "with \"seed\"; 3 or more blew up in a dense bed at d/h 4 "
+                                                  "with \"seed\"; 3 or more blew up with RK3 in a dense bed at d/h 4 "
                                                   "(docs/COUPLING.md)")
     # The near-contact cure of Kempe & Froehlich (2012) and Biegert et al. (2017) as docs/VALIDATION.md
     # reads them: below ~2h (the lubrication cutoff) the grid cannot drain the film, and forcing that
