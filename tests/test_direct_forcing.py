@@ -150,8 +150,9 @@ def test_crank_nicolson_viscosity_in_the_coupling_converges_and_costs_step_consi
 
 
 @pytest.mark.xfail(strict=True, reason="three or more marker passes blow up with RK3 in a dense bed at d/h 4 "
-                   "(test_liquid_tiny at 30 rpm: three passes at about 0.2 s, four at 0.04 s); two passes (the "
-                   "default) run, and so do three with Euler; not traced")
+                   "(test_liquid_tiny at 30 rpm: three passes at about 0.2 s, four at 0.04 s, the spheres' "
+                   "angular velocities growing first); two passes (the default) run, so do three with Euler, "
+                   "and three or four at d/h 6; not traced further")
 def test_three_marker_passes_stay_finite_in_a_dense_bed(tmp_path, device):
     """test_liquid_tiny (12 spheres in a 20 mm drum at 30 rpm, d/h 4) with RK3 and
     marker_forcing_passes = 3 for 0.3 s: the run should finish as it does with two passes."""
