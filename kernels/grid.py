@@ -383,8 +383,8 @@ correct_velocity = tuple(make_correct_velocity(component) for component in range
 # u* = u~ + delta, beta = c dt / 2 (Rai & Moin 1991; Uhlmann 2005). The rest of the viscous term,
 # div(mu d_d u), stays explicit (zero for uniform mu and div u = 0). delta is 0 on the walls, so
 # past a wall its ghost is -delta. Jacobi: the matrix is strictly diagonally dominant, and the
-# sweeps needed for a tolerance follow from the bound 6 b / (1 + 6 b) of the iteration's max-norm,
-# b = beta mu_max / (rho_min h^2) (viscous_sweep_count).
+# sweeps needed for a tolerance follow from the bound b / (1 + b) of the iteration's max-norm,
+# b = 6 beta mu_max / (rho_min h^2) (viscous_sweep_count).
 
 VISCOUS_MU_MAX = wp.constant(0)
 VISCOUS_RHO_MIN = wp.constant(1)

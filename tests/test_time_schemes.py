@@ -106,36 +106,6 @@ def test_euler_with_crank_nicolson_viscosity_keeps_its_advection_limit(courant):
         assert (amplitude > 1.01) if grows else (amplitude <= 1.0 + 1e-9), (factor, amplitude)
 
 
-@pytest.mark.parametrize("scheme", ["euler", "rk3"])
-@pytest.mark.parametrize("factor, grows", [(1.08, True), (0.9, False)])
-def test_solver_viscous_limit(scheme, factor, grows, device):
-    """The solver itself (advance and projection per stage) on a liquid at rest with a small
-    divergence-free perturbation in a 12^3 no-slip box: at 1.08 times the scheme's viscous limit
-    (R rho h^2 / (12 mu); Euler R = 2, RK3 2.513) the grid-scale modes grow, at 0.9 they decay.
-    The wall box's fastest mode sits 1.7% below 12 nu / h^2, so 8% past the limit is ~6% past it."""
-    n, h, nu, rho = 12, 1.0e-3, 1.0e-3, 1000.0
-    grid = FluidGrid(shape=(n, n, n), spacing=h)
-    solver = FluidSolver(FluidModel(grid=grid, gravity=(0.0, 0.0, 0.0), time_scheme=scheme,
-                                    pressure=PressureOptions(tolerance=1e-7)), device=device)
-    state, scratch = (solver.state(density=rho, viscosity=nu * rho) for _ in range(2))
-    rng = np.random.default_rng(3)
-    noise = [1e-6 * rng.standard_normal(grid.face_shape(a)).astype(np.float32) for a in range(3)]
-    scratch.velocity.assign(noise)
-    solver.project(state_in=state, state_out=scratch, dt=1.0)  # the divergence-free part
-    state.velocity.assign(scratch.velocity)
-    start = max(np.abs(c.numpy()).max() for c in state.velocity.components)
-    solver.check_stability(state=state, dt=1.0)
-    dt = factor * solver.stability().dt_viscous
-    solver.reset_stability()
-    assert dt == pytest.approx(factor * (2.0 if scheme == "euler" else gk.REAL_EXTENT_RK3) * h * h / (12.0 * nu), rel=1e-5)
-    for _ in range(60):
-        solver.step(state_in=state, state_out=scratch, dt=dt)
-        state, scratch = scratch, state
-    end = max(np.abs(c.numpy()).max() for c in state.velocity.components)
-    assert (end > 10.0 * start) if grows else (end < start), (start, end)
-    assert (solver.stability().violations > 0) == grows
-
-
 def perturbed_box(scheme: str, viscosity_scheme: str, device, *, tolerance: float = 1e-4, max_sweeps: int = 200):
     """A liquid at rest with a small divergence-free perturbation in a 12^3 no-slip box (h = 1 mm,
     nu = 1e-3 m^2/s): (solver, state, scratch)."""
@@ -150,6 +120,28 @@ def perturbed_box(scheme: str, viscosity_scheme: str, device, *, tolerance: floa
     solver.project(state_in=state, state_out=scratch, dt=1.0)  # the divergence-free part
     state.velocity.assign(scratch.velocity)
     return solver, state, scratch
+
+
+@pytest.mark.parametrize("scheme", ["euler", "rk3"])
+@pytest.mark.parametrize("factor, grows", [(1.08, True), (0.9, False)])
+def test_solver_viscous_limit(scheme, factor, grows, device):
+    """The solver itself (advance and projection per stage) on a liquid at rest with a small
+    divergence-free perturbation in a 12^3 no-slip box: at 1.08 times the scheme's viscous limit
+    (R rho h^2 / (12 mu); Euler R = 2, RK3 2.513) the grid-scale modes grow, at 0.9 they decay.
+    The wall box's fastest mode sits 1.7% below 12 nu / h^2, so 8% past the limit is ~6% past it."""
+    solver, state, scratch = perturbed_box(scheme, "explicit", device)
+    h, nu = solver.model.grid.spacing, 1.0e-3
+    start = max(np.abs(c.numpy()).max() for c in state.velocity.components)
+    solver.check_stability(state=state, dt=1.0)
+    dt = factor * solver.stability().dt_viscous
+    solver.reset_stability()
+    assert dt == pytest.approx(factor * (2.0 if scheme == "euler" else gk.REAL_EXTENT_RK3) * h * h / (12.0 * nu), rel=1e-5)
+    for _ in range(60):
+        solver.step(state_in=state, state_out=scratch, dt=dt)
+        state, scratch = scratch, state
+    end = max(np.abs(c.numpy()).max() for c in state.velocity.components)
+    assert (end > 10.0 * start) if grows else (end < start), (start, end)
+    assert (solver.stability().violations > 0) == grows
 
 
 @pytest.mark.parametrize("scheme", ["euler", "rk3"])
